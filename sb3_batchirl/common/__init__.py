@@ -1,0 +1,1 @@
+"""Shared utilities used across sb3_batchirl."""

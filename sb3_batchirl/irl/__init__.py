@@ -1,0 +1,1 @@
+"""Inverse reinforcement learning steps (max-margin, projection) for batch apprenticeship learning."""

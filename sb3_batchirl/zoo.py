@@ -1,0 +1,96 @@
+"""rl-baselines3-zoo style YAML configs: read, merge ``default`` with an env's entry, validate.
+
+The zoo keeps one top-level key per env id (and optionally ``default``); each value is a mapping of
+the algorithm's keyword arguments plus zoo keys such as ``n_timesteps`` and ``policy``. Unlike the
+zoo, nothing here is ever ``eval``-ed: ``policy_kwargs`` must be a mapping, and class names
+(activation functions) resolve through a fixed table.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch as th
+import yaml
+
+#: Directory of the configs shipped with the repository (``zoo_configs/`` next to the package).
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "zoo_configs"
+
+#: Activation names a config may use, mapped to the classes they mean. A fixed list, never eval.
+ACTIVATIONS: dict[str, type[th.nn.Module]] = {
+    "tanh": th.nn.Tanh,
+    "relu": th.nn.ReLU,
+    "elu": th.nn.ELU,
+    "leaky_relu": th.nn.LeakyReLU,
+    "gelu": th.nn.GELU,
+    "silu": th.nn.SiLU,
+}
+
+
+class ConfigError(ValueError):
+    """A config file or override is malformed (unknown key, wrong type, unknown env id)."""
+
+
+def resolve_activation(name: str | type[th.nn.Module]) -> type[th.nn.Module]:
+    """Map an activation name from a config (``"tanh"``, ``"nn.Tanh"``, ...) to its class.
+
+    :param name: a name from :data:`ACTIVATIONS`, optionally prefixed ``nn.`` and in any case,
+        or a ``torch.nn.Module`` subclass (returned unchanged)
+    :raises ConfigError: for a name outside the fixed list
+    """
+    if isinstance(name, type) and issubclass(name, th.nn.Module):
+        return name
+    if not isinstance(name, str):
+        raise ConfigError(f"activation must be a string, got {type(name).__name__}")
+    key = name.lower().removeprefix("nn.").removeprefix("th.nn.").removeprefix("torch.nn.")
+    aliases = {cls.__name__.lower(): cls for cls in ACTIVATIONS.values()}
+    if key in ACTIVATIONS:
+        return ACTIVATIONS[key]
+    if key in aliases:
+        return aliases[key]
+    raise ConfigError(f"unknown activation {name!r}; allowed: {sorted(ACTIVATIONS)}")
+
+
+def read_yaml(path: str | Path) -> dict[str, Any]:
+    """Read a zoo-style YAML file with the safe loader and check its top level is a mapping."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {str(path)!r} does not exist")
+    try:
+        with path.open() as f:
+            data = yaml.safe_load(f)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"config file {str(path)!r} is not valid YAML: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {str(path)!r} must hold a mapping of env ids at the top")
+    return data
+
+
+def deep_merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, Any]:
+    """Return ``base`` updated by ``override``, merging nested mappings key by key."""
+    merged = copy.deepcopy(dict(base))
+    for key, value in override.items():
+        if isinstance(value, Mapping) and isinstance(merged.get(key), Mapping):
+            merged[key] = deep_merge(merged[key], value)
+        else:
+            merged[key] = copy.deepcopy(value)
+    return merged
+
+
+def env_hyperparams(data: Mapping[str, Any], env_id: str, source: str = "config") -> dict[str, Any]:
+    """Select ``env_id``'s entry from a parsed zoo file, on top of its ``default`` entry.
+
+    :raises ConfigError: when the file has neither the env id nor a ``default`` entry
+    """
+    if env_id not in data and "default" not in data:
+        known = sorted(k for k in data if k != "default")
+        raise ConfigError(f"{source} has no entry for env {env_id!r}; known env ids: {known}")
+    default = data.get("default") or {}
+    entry = data.get(env_id) or {}
+    for name, value in (("default", default), (env_id, entry)):
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{source}: entry {name!r} must be a mapping of hyperparameters")
+    return deep_merge(default, entry)
