@@ -1,0 +1,129 @@
+"""The learned reward ``R_w(s, a) = w . phi(s, a)`` and wrappers that put it into gymnasium and SB3 envs.
+
+``LearnedReward`` is a plain callable ``(obs, actions) -> rewards`` (numpy in, numpy out, batched),
+so any code can use it. ``LearnedRewardWrapper`` (a gymnasium env) and ``LearnedRewardVecEnvWrapper``
+(an SB3 VecEnv) replace the env's reward by it and keep the original in ``info["original_reward"]``,
+so any SB3 algorithm can train online on the learned reward while you still score the true return.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
+
+from sb3_batchirl.common.preprocessing import obs_array_to_tensor
+from sb3_batchirl.features import StateActionFeatures
+
+
+class RewardFn(Protocol):
+    """A batched reward: (B, *obs_shape) observations and (B,) actions -> (B,) rewards."""
+
+    def __call__(self, observations: np.ndarray, actions: np.ndarray) -> np.ndarray: ...
+
+
+class LearnedReward:
+    """``R_w(s, a) = w . phi(s, a)`` with a fixed feature map (the IRL output).
+
+    :param feature_map: ``phi(s, a)``
+    :param weights: (d,) reward weights ``w``
+    :param observation_space: the space observations come from (for preprocessing)
+    :param device: where ``phi`` is computed
+    """
+
+    def __init__(
+        self,
+        feature_map: StateActionFeatures,
+        weights: np.ndarray,
+        observation_space: spaces.Space,
+        device: th.device | str = "cpu",
+    ) -> None:
+        w = np.asarray(weights, dtype=np.float64)
+        if w.shape != (feature_map.dim,) or not np.all(np.isfinite(w)):
+            raise ValueError(f"weights must be {feature_map.dim} finite numbers, got shape {w.shape}")
+        self.feature_map = feature_map
+        self.weights = w
+        self.observation_space = observation_space
+        self.device = th.device(device)
+        self._w = th.as_tensor(w, dtype=th.float32, device=self.device)
+
+    def __call__(self, observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """Rewards of (B, *obs_shape) observations and (B,) actions, as a (B,) float32 array."""
+        obs = obs_array_to_tensor(np.asarray(observations), self.observation_space, self.device)
+        acts = th.as_tensor(np.asarray(actions).reshape(-1), device=self.device).long()
+        if acts.shape[0] != obs.shape[0]:
+            raise ValueError(f"got {obs.shape[0]} observations but {acts.shape[0]} actions")
+        if acts.numel() and (acts.min() < 0 or acts.max() >= self.feature_map.n_actions):
+            raise ValueError(f"actions must be in [0, {self.feature_map.n_actions})")
+        with th.no_grad():
+            return (self.feature_map(obs, acts) @ self._w).cpu().numpy().astype(np.float32)
+
+    def all_actions(self, observations: np.ndarray) -> np.ndarray:
+        """Rewards of every action: (B, n_actions)."""
+        obs = obs_array_to_tensor(np.asarray(observations), self.observation_space, self.device)
+        with th.no_grad():
+            return (self.feature_map.all_actions(obs) @ self._w).cpu().numpy().astype(np.float32)
+
+
+class LearnedRewardWrapper(gym.Wrapper):
+    """Replace a gymnasium env's reward by ``reward_fn(s, a)``; the env's own reward goes to ``info``.
+
+    :param env: the env to wrap
+    :param reward_fn: a batched reward ``(obs, actions) -> rewards`` such as ``model.learned_reward``
+    """
+
+    def __init__(self, env: gym.Env, reward_fn: RewardFn) -> None:
+        super().__init__(env)
+        self.reward_fn = reward_fn
+        self._last_obs: Any = None
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self._last_obs = obs
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        if self._last_obs is None:
+            raise RuntimeError("call reset() before step()")
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        # R(s, a) is a function of the state the action was taken in, not of the state it led to.
+        learned = float(self.reward_fn(np.asarray(self._last_obs)[None], np.asarray(action).reshape(1))[0])
+        info = dict(info)
+        info["original_reward"] = reward
+        self._last_obs = obs
+        return obs, learned, terminated, truncated, info
+
+
+class LearnedRewardVecEnvWrapper(VecEnvWrapper):
+    """The VecEnv version of :class:`LearnedRewardWrapper`, computing all envs' rewards in one call."""
+
+    def __init__(self, venv: VecEnv, reward_fn: RewardFn) -> None:
+        super().__init__(venv)
+        self.reward_fn = reward_fn
+        self._last_obs: np.ndarray | None = None
+        self._actions: np.ndarray | None = None
+
+    def reset(self) -> Any:
+        self._last_obs = self.venv.reset()  # type: ignore[assignment]
+        return self._last_obs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions)
+        self.venv.step_async(actions)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        obs, rewards, dones, infos = self.venv.step_wait()
+        if self._last_obs is None or self._actions is None:
+            raise RuntimeError("call reset() before step()")
+        learned = np.asarray(self.reward_fn(self._last_obs, self._actions.reshape(len(rewards))), dtype=np.float32)
+        for info, original in zip(infos, rewards):
+            info["original_reward"] = float(original)
+        # After an auto-reset ``obs`` is already the next episode's first state, which is where the
+        # next action is taken, so it is the right "last observation" either way.
+        self._last_obs = obs  # type: ignore[assignment]
+        return obs, learned, dones, infos

@@ -1,0 +1,80 @@
+"""Learned reward and its env wrappers: the wrapped reward equals ``learned_reward`` exactly."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.env_util import make_vec_env
+
+from sb3_batchirl.features import StateActionFeatures
+from sb3_batchirl.rewards import LearnedReward, LearnedRewardVecEnvWrapper, LearnedRewardWrapper
+
+
+def _reward(seed: int = 0) -> LearnedReward:
+    th.manual_seed(seed)
+    layer = th.nn.Sequential(th.nn.Linear(4, 8), th.nn.Tanh())
+    fm = StateActionFeatures(layer, state_dim=8, n_actions=2, state_norm_bound=np.sqrt(8))
+    w = np.random.default_rng(seed).normal(size=fm.dim)
+    return LearnedReward(fm, w / np.linalg.norm(w), gym.make("CartPole-v1").observation_space)
+
+
+def test_feature_norm_bounded() -> None:
+    fm = _reward().feature_map
+    obs = th.randn(64, 4) * 10
+    feats = fm(obs, th.randint(0, 2, (64,)))
+    assert feats.shape == (64, 10)
+    assert th.all(feats.norm(dim=1) <= 1.0 + 1e-6)
+    all_a = fm.all_actions(obs)
+    th.testing.assert_close(all_a[:, 1], fm(obs, th.ones(64, dtype=th.long)))
+    probs = th.tensor([[0.25, 0.75]]).expand(64, 2)
+    th.testing.assert_close(fm.expected(obs, probs), 0.25 * all_a[:, 0] + 0.75 * all_a[:, 1])
+
+
+def test_learned_reward_is_linear_in_features() -> None:
+    reward = _reward()
+    obs = np.random.default_rng(1).normal(size=(5, 4)).astype(np.float32)
+    acts = np.array([0, 1, 1, 0, 1])
+    expected = reward.feature_map(th.as_tensor(obs), th.as_tensor(acts)).numpy() @ reward.weights
+    np.testing.assert_allclose(reward(obs, acts), expected, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(reward.all_actions(obs)[np.arange(5), acts], reward(obs, acts), rtol=1e-6)
+    with pytest.raises(ValueError, match="actions must be in"):
+        reward(obs, np.array([0, 1, 2, 0, 1]))
+    with pytest.raises(ValueError, match="5 observations but 4 actions"):
+        reward(obs, acts[:4])
+    with pytest.raises(ValueError, match="finite"):
+        LearnedReward(reward.feature_map, np.full(10, np.nan), reward.observation_space)
+
+
+def test_gym_wrapper_reward_equals_learned_reward() -> None:
+    reward = _reward()
+    env = LearnedRewardWrapper(gym.make("CartPole-v1"), reward)
+    obs, _ = env.reset(seed=0)
+    for t in range(20):
+        action = t % 2
+        next_obs, r, terminated, truncated, info = env.step(action)
+        assert r == pytest.approx(float(reward(obs[None], np.array([action]))[0]), abs=1e-7)
+        assert info["original_reward"] == 1.0
+        obs = next_obs
+        if terminated or truncated:
+            obs, _ = env.reset()
+
+
+def test_vec_wrapper_reward_equals_learned_reward() -> None:
+    reward = _reward()
+    venv = LearnedRewardVecEnvWrapper(make_vec_env("CartPole-v1", n_envs=3, seed=0), reward)
+    obs = venv.reset()
+    for _ in range(30):
+        actions = np.array([0, 1, 0])
+        next_obs, rewards, _, infos = venv.step(actions)
+        np.testing.assert_allclose(rewards, reward(obs, actions), rtol=1e-6)
+        assert all(info["original_reward"] == 1.0 for info in infos)
+        obs = next_obs
+
+
+def test_sb3_trains_on_wrapped_env() -> None:
+    from stable_baselines3 import PPO
+
+    env = LearnedRewardWrapper(gym.make("CartPole-v1"), _reward())
+    PPO("MlpPolicy", env, n_steps=64, batch_size=32, n_epochs=1, seed=0).learn(64)
