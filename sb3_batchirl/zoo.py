@@ -94,3 +94,29 @@ def env_hyperparams(data: Mapping[str, Any], env_id: str, source: str = "config"
         if not isinstance(value, Mapping):
             raise ConfigError(f"{source}: entry {name!r} must be a mapping of hyperparameters")
     return deep_merge(default, entry)
+
+
+def parse_overrides(items: list[str] | None) -> dict[str, Any]:
+    """Parse the zoo's ``-params key:value`` overrides; dotted keys reach nested mappings.
+
+    Values are read with YAML's safe loader (``1e-3``, ``[64, 64]``, ``true``), never evaluated.
+
+    :raises ConfigError: for an item without ``:``
+    """
+    result: dict[str, Any] = {}
+    for item in items or []:
+        key, sep, raw = item.partition(":")
+        if not sep or not key:
+            raise ConfigError(f"override {item!r} must look like key:value (nested keys as a.b:value)")
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"override {item!r}: cannot parse the value {raw!r}: {exc}") from exc
+        node = result
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"override {item!r} conflicts with another override of {part!r}")
+        node[leaf] = value
+    return result
