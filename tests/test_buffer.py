@@ -84,6 +84,12 @@ def test_from_replay_buffer_wrapped_around(trajectories: list[Trajectory]) -> No
     assert buf.n_trajectories == 2
 
 
+def test_one_step_trajectories() -> None:
+    trajs = [Trajectory(obs=np.zeros((2, 3), np.float32) + k, acts=np.array([k % 2]), terminal=True) for k in range(3)]
+    buf = DemonstrationBuffer.from_trajectories(trajs, BOX, ACTS)
+    assert buf.n_trajectories == 3 and buf.n_transitions == 3
+
+
 def test_discrete_observation_space() -> None:
     obs_space = spaces.Discrete(4)
     traj = Trajectory(obs=np.array([0, 1, 2, 3]), acts=np.array([1, 1, 0]), terminal=True)

@@ -336,7 +336,9 @@ class DemonstrationBuffer(ReplayBuffer):
 
 
 def _rows_equal(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.all(a.reshape(len(a), -1) == b.reshape(len(b), -1), axis=1)
+    # reshape(0, -1) is ambiguous for empty arrays, so give the row width explicitly.
+    width = int(np.prod(a.shape[1:]))
+    return np.all(a.reshape(len(a), width) == b.reshape(len(b), width), axis=1)
 
 
 def _check_ids(ids: Sequence[int] | np.ndarray | None, n: int) -> np.ndarray:
