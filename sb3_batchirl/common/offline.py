@@ -284,6 +284,10 @@ class OfflineLearnMixin(BaseAlgorithm):
         """Further tensor entries to store (e.g. RNG states)."""
         return {}
 
+    def _extra_header(self) -> dict[str, Any]:
+        """Further JSON-able header entries to store (read back by an overridden :meth:`_restore_state`)."""
+        return {}
+
     def _restore_extra_state(self, tensors: dict[str, Any]) -> None:
         """Restore what :meth:`_extra_tensor_state` stored."""
 
@@ -314,6 +318,7 @@ class OfflineLearnMixin(BaseAlgorithm):
             "action_space": space_to_dict(self.action_space),
             "num_timesteps": int(self.num_timesteps),
             "n_updates": int(self._n_updates),
+            **self._extra_header(),
         }
         tensors = {"policy": self.policy.state_dict(), "optimizer": self.policy.optimizer.state_dict()}
         save_archive(path, header, {**tensors, **self._extra_tensor_state()})

@@ -129,7 +129,7 @@ def _solve_qp(solver: str, **problem: np.ndarray) -> np.ndarray | None:
         warnings.simplefilter("ignore")
         try:
             x = qpsolvers.solve_qp(solver=solver, **problem, **options)
-        except Exception:  # noqa: BLE001 - any backend error is reported to the caller as a failed solve
+        except Exception:
             return None
     if x is None or not np.all(np.isfinite(x)):
         return None

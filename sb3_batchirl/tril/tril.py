@@ -277,6 +277,11 @@ class TRIL:
     # ----- files --------------------------------------------------------------------------------
     def save(self, path: str | Path) -> None:
         """Write the model (JSON header + network state dict, no pickle); ".zip" is added without a suffix."""
+        header, tensors = self.archive_parts()
+        save_archive(path, header, tensors)
+
+    def archive_parts(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        """(JSON header, tensor entries) of this model, for :meth:`save` or for embedding in another archive."""
         header = {
             "kind": "TRIL",
             "hyperparams": self._hyperparams,
@@ -288,7 +293,7 @@ class TRIL:
             "history": self.history,
         }
         state = {key: v.detach().cpu() for key, v in self.network.state_dict().items()}
-        save_archive(path, header, {"network": state})
+        return header, {"network": state}
 
     @classmethod
     def load(cls, path: str | Path, device: th.device | str = "auto") -> TRIL:
@@ -297,6 +302,13 @@ class TRIL:
         :raises ModelFileError: for a missing, damaged, foreign or inconsistent file
         """
         header, tensors = load_archive(path, device=get_device(device), expected_kind="TRIL")
+        return cls.from_archive_parts(header, tensors, device, source=str(path))
+
+    @classmethod
+    def from_archive_parts(
+        cls, header: dict[str, Any], tensors: dict[str, Any], device: th.device | str = "auto", source: str = "file"
+    ) -> TRIL:
+        """Rebuild a model from :meth:`archive_parts` output (the inverse of that method)."""
         self = cls.__new__(cls)
         try:
             self._set_hyperparams({**header["hyperparams"], "device": str(device)})
@@ -305,7 +317,7 @@ class TRIL:
             self.num_steps, self.best_step = int(header["num_steps"]), int(header["best_step"])
             self.stopped_early, self.history = bool(header["stopped_early"]), list(header["history"])
         except (KeyError, TypeError, ValueError, RuntimeError) as err:
-            raise ModelFileError(f"{path}: inconsistent TRIL model file ({type(err).__name__}: {err})") from err
+            raise ModelFileError(f"{source}: inconsistent TRIL model ({type(err).__name__}: {err})") from err
         self.network.eval()
         self._train_data = self._val_data = None
         return self

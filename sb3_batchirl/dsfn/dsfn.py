@@ -1,0 +1,374 @@
+"""DSFN: off-policy feature expectations ``mu^pi`` of any policy, learned from expert-only data by TD.
+
+Lee, Srinivasan & Doshi-Velez, "Truly Batch Apprenticeship Learning with Deep Successor Features", IJCAI 2019,
+https://www.ijcai.org/proceedings/2019/0835.pdf (Section 4.1, Eqn. 2; Appendix Table 2 for the defaults).
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.utils import get_device
+from torch import nn
+
+from sb3_batchirl.common.policies import action_probabilities
+from sb3_batchirl.common.preprocessing import obs_array_to_tensor
+from sb3_batchirl.data.buffer import DemonstrationBuffer
+from sb3_batchirl.dsfn.policies import (
+    FeatureMap,
+    SuccessorFeatureNetwork,
+    TransitionTensors,
+    feasible_box,
+    feature_range,
+    support_loss,
+    transition_tensors,
+    tree_backup_targets,
+)
+
+__all__ = ["DSFN", "MODES", "DSFNResult"]
+
+_ERROR_FLOOR = 1e-8  # relative squared validation error below which progress is not measurable in float32
+
+#: Per-mode defaults of the options left None. ``plain`` is the paper's estimator (Appendix Table 2: lr 3e-4,
+#: target rate 0.01, one-step targets); ``robust`` holds the values chosen by measurement (see ``DSFN``).
+MODES: dict[str, dict[str, Any]] = {
+    "plain": dict(
+        learning_rate=3e-4, tau=0.01, trace=0.0, residual=False, support_weight=0.0, clip_targets=False,
+        max_grad_norm=None, plateau_decay=1.0,
+    ),
+    "robust": dict(
+        learning_rate=3e-3, tau=0.05, trace=1.0, residual=True, support_weight=0.0, clip_targets=True,
+        max_grad_norm=10.0, plateau_decay=0.5,
+    ),
+}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class DSFNResult:
+    """Outcome of one :meth:`DSFN.evaluate` call.
+
+    :param mu: (d,) ``mu^pi``: mean over the start states of ``E_{a ~ pi(s0)} mu(s0, a)``
+    :param n_steps: gradient steps taken in this call
+    :param val_td_error: final validation error against the mode's targets, ``sum ||delta||^2 / sum ||G||^2``
+    :param train_seconds: wall-clock seconds of the call, precomputation included
+    :param converged: True when stopped by the validation rule, False when the step budget ran out
+    :param off_support_mass: mean probability ``pi`` puts on actions other than the data's next action, over
+        the training transitions whose next action is known (0 for the expert's own policy)
+    :param clipped_fraction: fraction of bootstrapped entries clamped to the feasible box at the last refresh
+    :param history: ``(step, val_td_error)`` at every validation check
+    """
+
+    mu: np.ndarray
+    n_steps: int
+    val_td_error: float
+    train_seconds: float
+    converged: bool
+    off_support_mass: float
+    clipped_fraction: float
+    history: tuple[tuple[int, float], ...]
+
+
+@dataclass
+class _Tables:
+    """Policy-dependent tensors of one split, computed once per evaluate call (the policy is fixed)."""
+
+    probs: th.Tensor  # (N, A) pi(. | s')
+    next_prob: th.Tensor  # (N, 1) pi(a_next | s'), 0 at trajectory ends
+    exp_phi: th.Tensor  # (N, d) E_{a' ~ pi} phi(s', a')
+
+
+class DSFN:
+    """Deep Successor Feature Network: evaluates ``mu^pi`` of any fixed policy from expert demonstrations.
+
+    For every transition ``(s, a, s')`` the paper's TD target (Eqn. 2) is ``phi(s, a)`` when ``s'`` is terminal and
+    ``phi(s, a) + gamma * E_{a' ~ pi(s')} mu_target(s', a')`` otherwise (a time-limit cut bootstraps). Expert-only
+    data has one action per state, so ``mu(s', a')`` for the actions ``pi`` takes off the data's support is never
+    fitted directly. ``mode="plain"`` is the paper's estimator. ``mode="robust"`` (default) uses tree-backup targets
+    along the data, learns only the continuation, clamps bootstraps to the feasible box and clips gradients;
+    measured on CartPole it converges many times faster and does not drift (``sb3_batchirl.benchmarks.dsfn_accuracy``).
+    Options left None take the mode's value from ``MODES``.
+
+    :param buffer: expert demonstrations to train on
+    :param feature_map: ``StateActionFeatures``-like module with ``forward(obs, a)``, ``all_actions(obs)``,
+        ``expected(obs, probs)`` and ``dim``, on flattened observations
+    :param gamma: discount factor
+    :param net_arch: hidden layer sizes of the successor-feature network
+    :param activation_fn: activation class (tanh in the paper)
+    :param learning_rate: Adam learning rate
+    :param adam_eps: Adam epsilon
+    :param batch_size: minibatch size
+    :param max_steps: gradient-step budget of one :meth:`evaluate` call
+    :param tau: Polyak rate of the target network
+    :param validation_buffer: held-out demonstrations for the stopping rule; None checks the training data
+    :param eval_interval: gradient steps between validation checks
+    :param patience: stop after this many checks in a row without a relative improvement of ``tol``
+    :param tol: relative improvement of the validation error that counts as progress
+    :param mode: ``"robust"`` or ``"plain"``
+    :param trace: tree-backup lambda: where ``pi`` agrees with the data's next action the data's own continuation
+        replaces the bootstrap (no importance ratios, so no variance blow-up); 0 is the one-step target of Eqn. 2
+    :param residual: learn only the continuation ``C``, ``mu(s, a) = phi(s, a) + gamma * C(s, a)``
+    :param support_weight: weight of a regulariser pulling ``mu(s, a')`` for the actions the data did not take
+        toward ``phi(s, a') - phi(s, a_data) + stopgrad(mu(s, a_data))`` (one deviating step keeps the
+        continuation). It biases every state toward the expert's continuation, covered or not, so it is off by default
+    :param clip_targets: clamp bootstrapped values and the returned estimates to the feasible box of ``mu``
+        (see ``feasible_box``)
+    :param max_grad_norm: gradient-norm clip; ``inf`` for none
+    :param plateau_decay: learning-rate factor per validation check without progress (reset each call); 1 for none
+    :param refresh_interval: gradient steps between recomputations of the tree-backup target table
+    :param feature_bounds: ``(lo, hi)`` per-component bounds of ``phi``; default its range over the data
+    :param num_threads: torch threads while training (these tiny networks run fastest on one); None keeps torch's
+    :param device: torch device or ``"auto"``
+    :param seed: seeds the network initialisation and the minibatch stream
+    :param verbose: 1 prints a line per validation check
+    """
+
+    def __init__(
+        self,
+        buffer: DemonstrationBuffer,
+        feature_map: FeatureMap,
+        gamma: float = 0.99,
+        net_arch: Sequence[int] = (64, 64),
+        activation_fn: type[nn.Module] = nn.Tanh,
+        learning_rate: float | None = None,
+        adam_eps: float = 1e-4,
+        batch_size: int = 32,
+        max_steps: int = 50_000,
+        tau: float | None = None,
+        validation_buffer: DemonstrationBuffer | None = None,
+        eval_interval: int = 500,
+        patience: int = 3,
+        tol: float = 5e-3,
+        mode: str = "robust",
+        trace: float | None = None,
+        residual: bool | None = None,
+        support_weight: float | None = None,
+        clip_targets: bool | None = None,
+        max_grad_norm: float | None = None,
+        plateau_decay: float | None = None,
+        refresh_interval: int = 50,
+        feature_bounds: tuple[np.ndarray, np.ndarray] | None = None,
+        num_threads: int | None = 1,
+        device: th.device | str = "auto",
+        seed: int | None = None,
+        verbose: int = 0,
+    ) -> None:
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {sorted(MODES)}, got {mode!r}")
+        given = dict(learning_rate=learning_rate, tau=tau, trace=trace, residual=residual)
+        given.update(support_weight=support_weight, clip_targets=clip_targets, max_grad_norm=max_grad_norm)
+        given.update(plateau_decay=plateau_decay)
+        opts = MODES[mode] | {k: v for k, v in given.items() if v is not None}
+        if not 0.0 <= gamma < 1.0 or not 0.0 < opts["tau"] <= 1.0 or not 0.0 <= opts["trace"] <= 1.0:
+            raise ValueError(f"need 0 <= gamma < 1, 0 < tau <= 1, 0 <= trace <= 1; got {gamma}, {opts}")
+        if min(batch_size, eval_interval, patience, refresh_interval, max_steps) < 1:
+            raise ValueError("batch_size, eval_interval, patience, refresh_interval and max_steps must be >= 1")
+        self.mode, self.gamma, self.tau, self.trace = mode, float(gamma), float(opts["tau"]), float(opts["trace"])
+        self.residual, self.support_weight = bool(opts["residual"]), float(opts["support_weight"])
+        self.clip_targets, self.plateau_decay = bool(opts["clip_targets"]), float(opts["plateau_decay"])
+        self.max_grad_norm = None if opts["max_grad_norm"] is None else float(opts["max_grad_norm"])
+        self.batch_size, self.max_steps, self.eval_interval = int(batch_size), int(max_steps), int(eval_interval)
+        self.patience, self.tol, self.refresh_interval = int(patience), float(tol), int(refresh_interval)
+        self.num_threads, self.verbose = num_threads, verbose
+        self.device = get_device(device)
+        self.feature_map: FeatureMap = feature_map.to(self.device)
+        self.n_actions, self.dim, self._obs_space = buffer.n_actions, int(feature_map.dim), buffer.observation_space
+        self.seed = int(th.randint(2**31 - 1, (1,)).item()) if seed is None else int(seed)
+        self.train = transition_tensors(buffer, self.feature_map, self.device)
+        self.val = self.train
+        if validation_buffer is not None:
+            self.val = transition_tensors(validation_buffer, self.feature_map, self.device)
+        self.raw_start_obs = buffer.flat()["observations"][buffer.traj_starts]
+        self.low, self.high = self._box(feature_bounds)
+        self._arch = (tuple(int(n) for n in net_arch), activation_fn, float(opts["learning_rate"]), float(adam_eps))
+        self._generator = th.Generator(device=self.device).manual_seed(self.seed)
+        self._reset_networks()
+
+    # ----- setup ---------------------------------------------------------------------------------
+    def _box(self, bounds: tuple[np.ndarray, np.ndarray] | None) -> tuple[th.Tensor, th.Tensor]:
+        if bounds is None:
+            low, high = feature_range(self.feature_map, th.cat([self.train.obs, self.train.next_obs]))
+        else:
+            low, high = (th.as_tensor(np.asarray(b), dtype=th.float32, device=self.device) for b in bounds)
+        return feasible_box(low.reshape(self.dim), high.reshape(self.dim), self.gamma)
+
+    def _reset_networks(self) -> None:
+        arch, activation, lr, eps = self._arch
+        with th.random.fork_rng(devices=[]):  # seeded init without touching the global stream
+            th.manual_seed(self.seed)
+            net = SuccessorFeatureNetwork.from_data(self.train.obs, self.n_actions, self.dim, arch, activation)
+        self.network = net.to(self.device)
+        self.target = copy.deepcopy(self.network).requires_grad_(False)
+        self._params: list[th.Tensor] = list(self.network.parameters())
+        self._target_params: list[th.Tensor] = list(self.target.parameters())
+        try:  # the fused kernel is much cheaper per step for these tiny networks
+            self.optimizer = th.optim.Adam(self._params, lr=lr, eps=eps, fused=True)
+        except (RuntimeError, TypeError):
+            self.optimizer = th.optim.Adam(self._params, lr=lr, eps=eps)
+
+    # ----- targets -------------------------------------------------------------------------------
+    def _tables(self, policy: Any, split: TransitionTensors, deterministic: bool) -> _Tables:
+        probs_np = action_probabilities(policy, split.raw_next_obs, self.n_actions, deterministic)
+        probs = th.as_tensor(probs_np, dtype=th.float32, device=self.device)
+        with th.no_grad():
+            exp_phi = self.feature_map.expected(split.next_obs, probs).float()
+        next_prob = probs.gather(1, split.next_actions.unsqueeze(1)) * split.next_known
+        return _Tables(probs=probs, next_prob=next_prob, exp_phi=exp_phi)
+
+    def _next_values(
+        self, net: nn.Module, split: TransitionTensors, tables: _Tables, idx: th.Tensor
+    ) -> tuple[th.Tensor, ...]:
+        """``V(s') = E_pi mu(s', .)`` and ``Q(s', a_next)``, both (B, d) in mu units, and the clamped count."""
+        out = net(split.next_obs[idx])
+        n_clamped = th.zeros((), device=self.device)
+        if self.clip_targets:
+            clamped = out.clamp(self.low, self.high)
+            n_clamped, out = (clamped != out).sum(), clamped
+        taken = out[th.arange(len(idx), device=self.device), split.next_actions[idx]]
+        value = (tables.probs[idx].unsqueeze(2) * out).sum(dim=1)
+        if self.residual:  # mu(s', a') = phi(s', a') + gamma * C(s', a')
+            value = tables.exp_phi[idx] + self.gamma * value
+            taken = split.phi_next[idx] + self.gamma * taken
+        return value, taken, n_clamped
+
+    @th.no_grad()
+    def _targets(
+        self, net: nn.Module, split: TransitionTensors, tables: _Tables, idx: th.Tensor | None = None
+    ) -> tuple:
+        """Targets ``G`` for rows ``idx`` (one-step) or for the whole split in order (tree-backup when ``trace``)."""
+        if idx is not None:
+            value, _, _ = self._next_values(net, split, tables, idx)
+            return split.phi[idx] + self.gamma * split.nonterminal[idx] * value, 0.0  # Eqn. 2 TD target
+        rows = th.arange(len(split.obs), device=self.device)
+        parts = [self._next_values(net, split, tables, chunk) for chunk in rows.split(8192)]
+        value, taken = th.cat([p[0] for p in parts]), th.cat([p[1] for p in parts])
+        clamped = float(sum(p[2] for p in parts)) / (len(rows) * self.n_actions * self.dim)
+        targets = tree_backup_targets(
+            split.phi, split.nonterminal, value, taken, tables.next_prob, self.gamma, self.trace, split.max_len
+        )  # trace 0 is Eqn. 2 exactly
+        return targets, clamped
+
+    def _predict(self, out: th.Tensor, split: TransitionTensors, idx: th.Tensor | slice) -> th.Tensor:
+        """``mu(s, a_data)`` in mu units from the network's (B, A, d) output on ``split.obs[idx]``."""
+        pred = out[th.arange(len(out), device=self.device), split.actions[idx]]
+        return split.phi[idx] + self.gamma * pred if self.residual else pred
+
+    # ----- training ------------------------------------------------------------------------------
+    def _train_step(self, idx: th.Tensor, tables: _Tables, table: th.Tensor | None) -> None:
+        split = self.train
+        target = self._targets(self.target, split, tables, idx)[0] if table is None else table[idx]
+        out = self.network(split.obs[idx])
+        loss = nn.functional.mse_loss(self._predict(out, split, idx), target)  # Eqn. 2 loss L(theta, pi)
+        if self.support_weight > 0 and self.n_actions > 1:
+            phi_all = None if self.residual else self.feature_map.all_actions(split.obs[idx]).float()
+            loss = loss + self.support_weight * support_loss(out, split.actions[idx], phi_all)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.max_grad_norm is not None and np.isfinite(self.max_grad_norm):
+            nn.utils.clip_grad_norm_(self._params, self.max_grad_norm)
+        self.optimizer.step()
+        with th.no_grad():  # Polyak: target <- target + tau * (online - target)
+            th._foreach_lerp_(self._target_params, self._params, self.tau)
+
+    @th.no_grad()
+    def _val_error(self, tables: _Tables) -> float:
+        """Validation error of the online network against its own targets, relative to their size."""
+        targets, _ = self._targets(self.network, self.val, tables)
+        pred = self._predict(self.network(self.val.obs), self.val, slice(None))
+        return float(((pred - targets) ** 2).sum() / (targets**2).sum().clamp_min(1e-12))
+
+    def _fit(self, tables: _Tables, val_tables: _Tables) -> tuple[int, bool, list[tuple[int, float]]]:
+        """Train until the stopping rule fires or the budget ends: (steps, converged, history)."""
+        best, bad, steps, table = np.inf, 0, 0, None
+        history: list[tuple[int, float]] = []
+        self._set_lr(self._arch[2])
+        while steps < self.max_steps and bad < self.patience:
+            chunk = min(self.eval_interval, self.max_steps - steps)
+            batches = th.randint(len(self.train.obs), (chunk, self.batch_size), generator=self._generator,
+                                 device=self.device)  # fmt: skip
+            for idx in batches:
+                if self.trace > 0 and steps % self.refresh_interval == 0:
+                    table = self._targets(self.target, self.train, tables)[0]  # tree-backup table from the target
+                self._train_step(idx, tables, table)
+                steps += 1
+            history.append((steps, self._val_error(val_tables)))
+            if self.verbose:
+                print(f"DSFN step {steps}: validation error {history[-1][1]:.4g}")
+            # Stopping rule: `patience` checks in a row without a relative improvement of `tol`; below the floor
+            # the error is float32 round-off and "improvements" are noise.
+            error = history[-1][1]
+            best, bad = (error, 0) if _ERROR_FLOOR < error < best * (1.0 - self.tol) else (best, bad + 1)
+            if bad:  # on a plateau, smaller steps shrink the SGD noise left in the estimate
+                self._set_lr(self._arch[2] * self.plateau_decay**bad)
+        return steps, bad >= self.patience, history
+
+    def _set_lr(self, lr: float) -> None:
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+
+    # ----- public API ----------------------------------------------------------------------------
+    def evaluate(
+        self, policy: Any, warm_start: bool = True, deterministic: bool = True, start_observations: Any = None
+    ) -> DSFNResult:
+        """Fit ``mu^pi`` for a fixed policy and return its value at the start states.
+
+        :param policy: anything :func:`~sb3_batchirl.common.policies.action_probabilities` accepts
+        :param warm_start: continue from the previous call's weights (else re-initialise, same seed)
+        :param deterministic: greedy actions for SB3 policies
+        :param start_observations: raw (n, *obs_shape) start states; default the training data's ``s_0``
+        """
+        began, threads = time.perf_counter(), th.get_num_threads()
+        if self.num_threads is not None:
+            th.set_num_threads(self.num_threads)
+        try:
+            if not warm_start:
+                self._reset_networks()
+            tables = self._tables(policy, self.train, deterministic)
+            val_tables = tables if self.val is self.train else self._tables(policy, self.val, deterministic)
+            steps, converged, history = self._fit(tables, val_tables)
+            mu = self._start_value(policy, start_observations, deterministic)
+            clipped = self._targets(self.target, self.train, tables)[1]
+        finally:
+            th.set_num_threads(threads)
+        known = float(self.train.next_known.sum())
+        return DSFNResult(
+            mu=mu,
+            n_steps=steps,
+            val_td_error=history[-1][1],
+            train_seconds=time.perf_counter() - began,
+            converged=converged,
+            off_support_mass=1.0 - float(tables.next_prob.sum()) / known if known > 0 else 0.0,
+            clipped_fraction=clipped,
+            history=tuple(history),
+        )
+
+    def _start_value(self, policy: Any, start_observations: Any, deterministic: bool) -> np.ndarray:
+        raw = self.raw_start_obs if start_observations is None else np.asarray(start_observations)
+        probs = th.as_tensor(action_probabilities(policy, raw, self.n_actions, deterministic), dtype=th.float32)
+        # mu^pi = mean over the start states s0 of E_{a ~ pi(s0)} mu(s0, a)
+        expected = (probs.to(self.device).unsqueeze(2) * self._mu_all(self._flat(raw))).sum(dim=1)
+        return expected.mean(dim=0).double().cpu().numpy()
+
+    def _flat(self, observations: Any) -> th.Tensor:
+        return obs_array_to_tensor(np.asarray(observations), self._obs_space, self.device)
+
+    @th.no_grad()
+    def _mu_all(self, obs: th.Tensor) -> th.Tensor:
+        out = self.network(obs)
+        if self.clip_targets:  # projecting onto the feasible box can only move an estimate closer to the truth
+            out = out.clamp(self.low, self.high)
+        return self.feature_map.all_actions(obs).float() + self.gamma * out if self.residual else out
+
+    def mu_all(self, observations: np.ndarray) -> np.ndarray:
+        """(B, A, d) estimates ``mu(s, a)`` for every action at raw observations (B, *obs_shape)."""
+        return self._mu_all(self._flat(observations)).cpu().numpy()
+
+    def mu_sa(self, observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """(B, d) estimates ``mu(s, a)`` for paired raw observations and integer actions."""
+        mu_all = self.mu_all(observations)
+        return mu_all[np.arange(len(mu_all)), np.asarray(actions, dtype=np.int64).reshape(-1)]

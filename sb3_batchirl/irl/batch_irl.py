@@ -1,0 +1,349 @@
+"""``BatchIRL``: Algorithm 1 of the paper (batch max-margin IRL with a TRIL warm start and DSFN), in SB3's API.
+
+Data flows one way: demonstrations -> TRIL (``pi_0`` and ``phi``) -> ``mu_E`` -> for each iteration:
+``mu^{pi_i}`` off-policy (DSFN, or LSTD-mu for the baseline) -> max-margin QP -> ``w_i`` -> offline Double DQN on
+the relabelled data -> ``pi_{i+1}``. Nothing ever steps an environment.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
+from stable_baselines3.common.utils import configure_logger
+
+from sb3_batchirl.common.offline import OfflineLearnMixin, check_discrete_actions
+from sb3_batchirl.common.policies import action_probabilities
+from sb3_batchirl.common.save_util import ModelFileError
+from sb3_batchirl.data.buffer import DemonstrationBuffer
+from sb3_batchirl.features import StateActionFeatures
+from sb3_batchirl.irl.estimators import make_estimator, make_feature_map, rebuild_feature_map, resolve_demonstrations
+from sb3_batchirl.irl.feature_expectations import expert_feature_expectations
+from sb3_batchirl.irl.max_margin import MarginSolution, max_margin_weights, projection_step
+from sb3_batchirl.irl.records import IRLIteration, distance
+from sb3_batchirl.offline_dqn.offline_dqn import OfflineDDQN
+from sb3_batchirl.offline_dqn.policies import OfflineQPolicy
+from sb3_batchirl.rewards import LearnedReward
+from sb3_batchirl.tril.tril import TRIL
+
+SelfBatchIRL = TypeVar("SelfBatchIRL", bound="BatchIRL")
+WEIGHT_METHODS = ("max_margin", "projection")
+
+
+class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
+    """Truly batch apprenticeship learning: a reward ``R_w = w . phi(s, a)`` and its policy, from demonstrations only.
+
+    Paper: Lee, Srinivasan & Doshi-Velez, "Truly Batch Apprenticeship Learning with Deep Successor Features",
+    IJCAI 2019, https://www.ijcai.org/proceedings/2019/0835.pdf (Algorithm 1; defaults from Appendix Table 2).
+
+    :param policy: the MDP solver's policy: ``"MlpPolicy"`` (OfflineDDQN's Q-network with a BCQ support mask)
+    :param buffer: expert demonstrations: a ``DemonstrationBuffer``, a bundled env id or a ``.npz`` path; None
+        takes the bundled demonstrations of ``env``'s id
+    :param env: optional env, never stepped (SB3 and the zoo pass one); its spaces must match the data's
+    :param n_trajectories: keep this many trajectories of ``buffer`` (drawn with ``seed``); None keeps all
+    :param validation_fraction: share of trajectories held out (paper: 70/30 by trajectory)
+    :param gamma: discount factor
+    :param n_iterations: most IRL iterations (paper: 10)
+    :param epsilon: stop when ``||mu_E - mu^{pi_i}|| < epsilon`` (paper: 0.1)
+    :param delta: stop when the validation action error of ``pi_i`` is below ``delta``
+    :param accuracy_change_tol: stop when validation accuracy changes by less than this fraction between two
+        consecutive IRL policies (paper: 5%); 0 disables the rule
+    :param weight_method: ``"max_margin"`` (the QP over all earlier policies) or ``"projection"`` (Abbeel & Ng)
+    :param estimator: ``"dsfn"`` (the paper) or ``"lstd_mu"`` (the LSTD-mu baseline in the same loop)
+    :param features: ``"tril"`` (the paper) or ``"handmade"`` (the paper's baseline features for the env)
+    :param solver_steps: gradient steps of the offline Double DQN per iteration (warm-started across iterations)
+    :param tril_kwargs: keyword arguments of :class:`~sb3_batchirl.tril.TRIL`
+    :param estimator_kwargs: keyword arguments of :class:`~sb3_batchirl.dsfn.DSFN` (or ``LSTDMu``)
+    :param solver_kwargs: keyword arguments of :class:`~sb3_batchirl.offline_dqn.OfflineDDQN`
+    :param policy_kwargs: the solver policy's keyword arguments (``net_arch``, ``activation_fn``)
+    :param tensorboard_log: tensorboard folder (None: none)
+    :param verbose: 0 quiet, 1 one line per IRL iteration
+    :param seed: seeds the split, every network and every minibatch stream
+    :param device: torch device or ``"auto"``
+    :param _init_setup_model: build the networks now (``load`` passes False)
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": OfflineQPolicy}
+    policy: OfflineQPolicy
+
+    def __init__(
+        self,
+        policy: str | type[OfflineQPolicy] = "MlpPolicy",
+        buffer: DemonstrationBuffer | str | None = None,
+        env: GymEnv | str | None = None,
+        n_trajectories: int | None = None,
+        validation_fraction: float = 0.3,
+        gamma: float = 0.99,
+        n_iterations: int = 10,
+        epsilon: float = 0.1,
+        delta: float = 0.0,
+        accuracy_change_tol: float = 0.05,
+        weight_method: str = "max_margin",
+        estimator: str = "dsfn",
+        features: str = "tril",
+        solver_steps: int = 3000,
+        tril_kwargs: dict[str, Any] | None = None,
+        estimator_kwargs: dict[str, Any] | None = None,
+        solver_kwargs: dict[str, Any] | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        tensorboard_log: str | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        if weight_method not in WEIGHT_METHODS:
+            raise ValueError(f"weight_method must be one of {WEIGHT_METHODS}, got {weight_method!r}")
+        if not 0.0 < validation_fraction < 1.0 or not 0.0 <= gamma < 1.0 or n_iterations < 1 or solver_steps < 1:
+            raise ValueError("need 0 < validation_fraction < 1, 0 <= gamma < 1, n_iterations >= 1, solver_steps >= 1")
+        super().__init__(
+            policy, env, learning_rate=3e-4, policy_kwargs=policy_kwargs, tensorboard_log=tensorboard_log,
+            verbose=verbose, device=device, seed=seed, supported_action_spaces=None,
+        )  # fmt: skip
+        if self.env is not None:
+            check_discrete_actions(self.env.action_space, "the env's", "BatchIRL")
+        self.n_trajectories, self.validation_fraction, self.gamma = n_trajectories, validation_fraction, gamma
+        self.n_iterations, self.epsilon, self.delta = n_iterations, epsilon, delta
+        self.accuracy_change_tol, self.weight_method = accuracy_change_tol, weight_method
+        self.estimator, self.features, self.solver_steps = estimator, features, solver_steps
+        self.tril_kwargs = dict(tril_kwargs or {})
+        self.estimator_kwargs = dict(estimator_kwargs or {})
+        self.solver_kwargs = dict(solver_kwargs or {})
+        self.buffer = resolve_demonstrations(buffer, self.env, n_trajectories, seed)
+        self._adopt_data_spaces(buffer=self.buffer)
+        self.n_envs = 1 if self.env is None else self.n_envs
+        self.history: list[IRLIteration] = []
+        self.iterate_states: list[dict[str, th.Tensor]] = []  # solver policy of iteration i at index i - 1
+        self.best_iteration: int | None = None
+        self.tril: TRIL | None = None
+        self.mu_expert: np.ndarray | None = None
+        self._feature_map: StateActionFeatures | None = None
+        if _init_setup_model:
+            if getattr(self, "observation_space", None) is None:
+                raise ValueError("BatchIRL needs demonstrations: pass buffer=... or an env with bundled data")
+            self._setup_model()
+
+    # ----- model ----------------------------------------------------------------------------------
+    def _setup_model(self) -> None:
+        self._setup_lr_schedule()
+        self.set_random_seed(self.seed)
+        behaviour = self.solver_kwargs.get("behaviour", "bcq")
+        threshold = self.solver_kwargs.get("bcq_threshold", 0.3) if behaviour == "bcq" else None
+        self.policy = self.policy_class(  # type: ignore[assignment]
+            self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs, bcq_threshold=threshold
+        ).to(self.device)
+
+    @property
+    def weights(self) -> np.ndarray:
+        """Reward weights ``w`` of the chosen iterate."""
+        if self.best_iteration is None:
+            raise RuntimeError("BatchIRL has not learned a reward yet: call learn() first")
+        row = self.history[self.best_iteration]
+        assert row.weights is not None
+        return np.asarray(row.weights)
+
+    @property
+    def learned_reward(self) -> LearnedReward:
+        """``R_w(s, a) = w . phi(s, a)`` of the chosen iterate: a batched numpy callable ``(obs, actions)``."""
+        if self._feature_map is None:
+            raise RuntimeError("BatchIRL has no feature map yet: call learn() first")
+        return LearnedReward(self._feature_map, self.weights, self.observation_space, device=self.device)
+
+    def iterate_policy(self, iteration: int) -> BasePolicy:
+        """The policy of one IRL iteration (0 is TRIL's ``pi_0``), usable with ``evaluate_policy``."""
+        if iteration == 0:
+            if self.tril is None:
+                raise RuntimeError("no TRIL warm start yet: call learn() first")
+            return self.tril.policy
+        if not 1 <= iteration <= len(self.iterate_states):
+            raise ValueError(f"iteration must be in [0, {len(self.iterate_states)}], got {iteration}")
+        policy = copy.deepcopy(self.policy)
+        policy.load_state_dict(self.iterate_states[iteration - 1])
+        policy.set_training_mode(False)
+        return policy
+
+    # ----- Algorithm 1 --------------------------------------------------------------------------
+    def learn(
+        self: SelfBatchIRL,
+        total_timesteps: int | None = None,
+        callback: MaybeCallback = None,
+        log_interval: int = 1,
+        tb_log_name: str = "BatchIRL",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfBatchIRL:
+        """Run the warm start and up to ``n_iterations`` IRL iterations; keep the best by validation accuracy.
+
+        :param total_timesteps: most IRL iterations in this call (one "timestep" is one IRL iteration, since
+            nothing steps an env); None uses ``n_iterations``
+        :param callback: SB3 callback(s), called once per IRL iteration; returning False stops the loop
+        :param log_interval: IRL iterations between logger dumps
+        :param tb_log_name: tensorboard run name
+        :param reset_num_timesteps: start counting iterations from 0
+        :param progress_bar: a progress bar over IRL iterations
+        """
+        if self.buffer is None:
+            raise ValueError("BatchIRL has no demonstrations: pass buffer=... when creating or loading it")
+        budget = self.n_iterations if total_timesteps is None else int(total_timesteps)
+        custom_logger = self._custom_logger
+        if not custom_logger:  # verbose 1 prints one line per iteration; SB3's log tables from verbose 2
+            self.set_logger(configure_logger(self.verbose - 1, self.tensorboard_log, tb_log_name, reset_num_timesteps))
+        total_timesteps, cb = self._setup_offline_learn(budget, callback, reset_num_timesteps, tb_log_name,
+                                                        progress_bar)  # fmt: skip
+        self._custom_logger = custom_logger
+        cb.on_training_start(locals(), globals())
+        try:
+            self._run(total_timesteps, cb, log_interval)
+        finally:
+            self._finish_offline_learn()
+            cb.on_training_end()
+        return self
+
+    def _run(self, total: int, callback: Any, log_interval: int) -> None:
+        train, val = self.buffer.split((1 - self.validation_fraction, self.validation_fraction), seed=self.seed)
+        self._train, self._val = train, val
+        if self.tril is None:  # Step 0: the TRIL warm start gives pi_0 and phi
+            self.tril = TRIL(train, val, seed=self.seed, device=self.device, **self.tril_kwargs).learn()
+        fm = self._feature_map or make_feature_map(self.features, self.tril, train, self.observation_space, self.seed)
+        # Step 1: mu_E, discounted per trajectory from its own start
+        self.mu_expert = expert_feature_expectations(train, fm, self.gamma)
+        self._estimator = make_estimator(self.estimator, train, val, fm, self.gamma, self.seed, self.device,
+                                         self.estimator_kwargs)  # fmt: skip
+        self._solver = OfflineDDQN(self.policy_class, train, gamma=self.gamma, seed=self.seed, device=self.device,
+                                   policy_kwargs=self.policy_kwargs, **self.solver_kwargs)  # fmt: skip
+        self._feature_map = fm
+        if not self.history:
+            self._record(self._evaluate_policy(0, self.tril, time.perf_counter()))
+        while self.num_timesteps < total:
+            row = self._iteration(len(self.history))
+            self._record(row)
+            self.num_timesteps += 1
+            callback.update_locals(locals())
+            if self.num_timesteps % max(1, log_interval) == 0:
+                self._dump_offline_logs()
+            if not callback.on_step() or self._should_stop():
+                break
+        self._select_best()
+
+    def _iteration(self, i: int) -> IRLIteration:
+        began = time.perf_counter()
+        solution = self._weights()  # Step 2: the max-margin QP over every earlier policy
+        reward = LearnedReward(self._feature_map, solution.w, self.observation_space, device=self.device)
+        self._solver.reward_fn = reward  # Step 3: solve the MDP for R = w . phi, warm-started from pi_{i-1}
+        try:
+            self._solver.learn(self.solver_steps, reset_num_timesteps=False, log_interval=0)
+        except FloatingPointError as err:
+            raise FloatingPointError(f"BatchIRL iteration {i}, MDP solver: {err}") from err
+        self.iterate_states.append({k: v.detach().clone() for k, v in self._solver.policy.state_dict().items()})
+        row = self._evaluate_policy(i, self._solver, began)
+        return IRLIteration(**{**row.to_dict(), "weights": solution.w.tolist(), "margin": solution.margin,
+                               "qp_status": solution.status, "solver_steps": self.solver_steps})  # fmt: skip
+
+    def _weights(self) -> MarginSolution:
+        mus = np.array([row.mu for row in self.history])
+        assert self.mu_expert is not None
+        if self.weight_method == "max_margin":
+            return max_margin_weights(self.mu_expert, mus)
+        mu_bar = None
+        for mu in mus:  # Abbeel & Ng's projection: replay the projections over the policies so far
+            w, mu_bar = projection_step(self.mu_expert, mu_bar, mu)
+        norm = float(np.linalg.norm(w))
+        status = "optimal" if norm > 1e-12 else "degenerate"
+        return MarginSolution(w=w / norm if norm > 1e-12 else w, margin=norm, status=status, message="projection")
+
+    def _evaluate_policy(self, i: int, policy: Any, began: float) -> IRLIteration:
+        result = self._estimator.evaluate(policy, warm_start=True)
+        mu = np.asarray(result.mu, dtype=np.float64)
+        if not np.all(np.isfinite(mu)):
+            raise FloatingPointError(f"BatchIRL iteration {i}: the {self.estimator} estimate of mu is NaN/inf")
+        assert self.mu_expert is not None
+        flat = self._val.flat()
+        probs = action_probabilities(policy, flat["observations"], self._val.n_actions)
+        accuracy = float(np.mean(probs.argmax(axis=1) == flat["actions"]))
+        extra = {k: float(getattr(result, k)) for k in ("val_td_error", "off_support_mass") if hasattr(result, k)}
+        return IRLIteration(
+            iteration=i, policy="TRIL" if i == 0 else "OfflineDDQN", mu=mu.tolist(),
+            distance=distance(self.mu_expert, mu), val_accuracy=accuracy,
+            estimator_steps=int(getattr(result, "n_steps", 0)), seconds=time.perf_counter() - began, extra=extra,
+        )  # fmt: skip
+
+    def _record(self, row: IRLIteration) -> None:
+        self.history.append(row)
+        for key in ("distance", "val_accuracy", "margin"):
+            value = getattr(row, key)
+            if value is not None:
+                self.logger.record(f"irl/{key}", value)
+        self.logger.record("irl/iteration", row.iteration)
+        self.logger.record("time/iteration_seconds", row.seconds)
+        if self.verbose >= 1:
+            margin = "" if row.margin is None else f" margin {row.margin:.4f} ({row.qp_status})"
+            print(f"IRL iteration {row.iteration} [{row.policy}]: ||mu_E - mu|| {row.distance:.4f}, "
+                  f"val accuracy {row.val_accuracy:.3f}{margin}, {row.seconds:.1f}s")  # fmt: skip
+
+    def _should_stop(self) -> bool:
+        last = self.history[-1]
+        if last.distance < self.epsilon or 1.0 - last.val_accuracy < self.delta:
+            return True
+        if last.qp_status in ("infeasible", "degenerate"):
+            return True  # mu_E lies in the hull of the policies found: max-margin has converged
+        if self.accuracy_change_tol > 0 and len(self.history) >= 3:  # two IRL policies to compare
+            before = max(self.history[-2].val_accuracy, 1e-12)
+            return abs(last.val_accuracy - before) / before < self.accuracy_change_tol
+        return False
+
+    def _select_best(self) -> None:
+        candidates = [row for row in self.history if row.iteration >= 1]
+        if not candidates:
+            return
+        best = max(candidates, key=lambda row: (row.val_accuracy, -row.iteration))
+        self.best_iteration = best.iteration
+        self.policy.load_state_dict(self.iterate_states[best.iteration - 1])
+        self.policy.set_training_mode(False)
+
+    # ----- files ----------------------------------------------------------------------------------
+    def _hyperparameters(self) -> dict[str, Any]:
+        names = ("n_trajectories", "validation_fraction", "gamma", "n_iterations", "epsilon", "delta",
+                 "accuracy_change_tol", "weight_method", "estimator", "features", "solver_steps", "tril_kwargs",
+                 "estimator_kwargs", "solver_kwargs", "tensorboard_log", "verbose", "seed")  # fmt: skip
+        return {name: getattr(self, name) for name in names}
+
+    def _extra_header(self) -> dict[str, Any]:
+        tril_header = None if self.tril is None else self.tril.archive_parts()[0]
+        return {
+            "history": [row.to_dict() for row in self.history],
+            "best_iteration": self.best_iteration,
+            "mu_expert": None if self.mu_expert is None else self.mu_expert.tolist(),
+            "tril": tril_header,
+            "env_id": None if self.buffer is None else self.buffer.env_id,
+        }
+
+    def _extra_tensor_state(self) -> dict[str, Any]:
+        tensors: dict[str, Any] = {f"iterate_{i + 1}": state for i, state in enumerate(self.iterate_states)}
+        if self.tril is not None:
+            tensors["tril"] = self.tril.archive_parts()[1]
+        if self._feature_map is not None:
+            tensors["feature_map"] = {k: v.detach().cpu() for k, v in self._feature_map.state_dict().items()}
+        return tensors
+
+    def _restore_state(self, header: dict[str, Any], tensors: dict[str, Any], path: Any) -> None:
+        super()._restore_state(header, tensors, path)
+        try:
+            self.history = [IRLIteration.from_dict(row) for row in header["history"]]
+            self.best_iteration = header["best_iteration"]
+            self.mu_expert = None if header["mu_expert"] is None else np.asarray(header["mu_expert"])
+            self.iterate_states = [tensors[f"iterate_{i}"] for i in range(1, len(self.history))]
+            if header["tril"] is not None:
+                self.tril = TRIL.from_archive_parts(header["tril"], tensors["tril"], self.device, str(path))
+            if "feature_map" in tensors:
+                self._feature_map = rebuild_feature_map(
+                    self.features, self.tril, header.get("env_id"), self.observation_space, self.action_space,
+                    self.seed, tensors["feature_map"],
+                )  # fmt: skip
+        except (KeyError, TypeError, ValueError, RuntimeError) as err:
+            raise ModelFileError(f"{path}: inconsistent BatchIRL file ({type(err).__name__}: {err})") from err

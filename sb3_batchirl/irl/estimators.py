@@ -1,0 +1,119 @@
+"""The pluggable parts of the IRL loop: where the data come from, the feature map and the mu estimator."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch as th
+from gymnasium import spaces
+
+from sb3_batchirl.data.buffer import DemonstrationBuffer
+from sb3_batchirl.data.bundled import load_demonstrations
+from sb3_batchirl.features import StateActionFeatures
+
+ESTIMATORS = ("dsfn", "lstd_mu")
+FEATURES = ("tril", "handmade")
+
+
+def resolve_demonstrations(
+    buffer: DemonstrationBuffer | str | Path | None, env: Any, n_trajectories: int | None, seed: int | None
+) -> DemonstrationBuffer | None:
+    """The demonstrations to learn from: a buffer, a bundled env id or path, or the env's bundled data.
+
+    :param buffer: what the user passed
+    :param env: the (vectorised) env, whose id names bundled data when ``buffer`` is None
+    :param n_trajectories: keep this many trajectories (seeded draw); None keeps all
+    :param seed: seed of that draw
+    """
+    if buffer is None and env is not None:
+        env_id = _env_id(env)
+        if env_id is None:
+            raise ValueError("pass buffer=...: the env has no id that names bundled demonstrations")
+        buffer = env_id
+    if buffer is None:
+        return None
+    if isinstance(buffer, (str, Path)):
+        buffer = load_demonstrations(buffer)
+    if not isinstance(buffer, DemonstrationBuffer):
+        raise TypeError(f"buffer must be a DemonstrationBuffer, an env id or a path, got {type(buffer).__name__}")
+    if n_trajectories is not None:
+        buffer = buffer.subsample(n_trajectories, seed=seed)
+    return buffer
+
+
+def _env_id(env: Any) -> str | None:
+    specs = env.get_attr("spec") if hasattr(env, "get_attr") else [getattr(env, "spec", None)]
+    return getattr(specs[0], "id", None) if specs else None
+
+
+def make_feature_map(
+    kind: str, tril: Any, buffer: DemonstrationBuffer | None, observation_space: spaces.Space, seed: int | None
+) -> StateActionFeatures:
+    """``phi(s, a)``: TRIL's learned features (the paper), or the paper's hand-made baseline features."""
+    if kind == "tril":
+        return tril.feature_map()
+    if kind == "handmade":
+        from sb3_batchirl.features import handmade_feature_map
+
+        if buffer is None or buffer.env_id is None:
+            raise ValueError("hand-made features need demonstrations that name their env id")
+        return handmade_feature_map(buffer.env_id, buffer, seed=seed or 0)
+    raise ValueError(f"features must be one of {FEATURES}, got {kind!r}")
+
+
+def rebuild_feature_map(
+    kind: str,
+    tril: Any,
+    env_id: str | None,
+    observation_space: spaces.Space,
+    action_space: spaces.Space,
+    seed: int | None,
+    state: dict[str, th.Tensor],
+) -> StateActionFeatures:
+    """The feature map of a saved model: the same module skeleton, then its saved tensors (no data needed)."""
+    if kind == "tril":
+        fm = tril.feature_map()
+    elif kind == "handmade":
+        from sb3_batchirl.features import (
+            GaussianKernelStateFeatures,
+            ProductStateActionFeatures,
+            RandomFourierStateFeatures,
+            handmade_feature_map,
+        )
+
+        n_actions = int(action_space.n)  # type: ignore[attr-defined]
+        if env_id is not None and env_id.startswith("MountainCar"):
+            fm = handmade_feature_map(env_id, n_actions=n_actions)
+        else:
+            dim = int(state["state_features.mean"].numel())
+            basis: RandomFourierStateFeatures | GaussianKernelStateFeatures = RandomFourierStateFeatures(
+                th.zeros(dim), th.ones(dim), seed=seed or 0
+            )
+            fm = ProductStateActionFeatures(basis, basis.n_features, n_actions, basis.norm_bound)
+    else:
+        raise ValueError(f"features must be one of {FEATURES}, got {kind!r}")
+    fm.load_state_dict(state)
+    return fm
+
+
+def make_estimator(
+    kind: str,
+    train: DemonstrationBuffer,
+    val: DemonstrationBuffer,
+    feature_map: StateActionFeatures,
+    gamma: float,
+    seed: int | None,
+    device: th.device,
+    kwargs: dict[str, Any],
+) -> Any:
+    """An off-policy feature-expectation estimator with ``evaluate(policy, warm_start) -> result.mu``."""
+    if kind == "dsfn":
+        from sb3_batchirl.dsfn.dsfn import DSFN
+
+        return DSFN(train, feature_map, gamma=gamma, validation_buffer=val, seed=seed, device=device, **kwargs)
+    if kind == "lstd_mu":
+        from sb3_batchirl.baselines.lstd_mu import LSTDMu
+
+        return LSTDMu(train, feature_map, gamma=gamma, **kwargs)
+    raise ValueError(f"estimator must be one of {ESTIMATORS}, got {kind!r}")

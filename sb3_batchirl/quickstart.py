@@ -1,0 +1,84 @@
+"""The main job: BatchIRL on the bundled CartPole-v1 demonstrations, scored on the simulator.
+
+    python -m sb3_batchirl quickstart [--env CartPole-v1] [--n-trajectories 10] [--seed 0] [--out runs/quickstart]
+
+Prints expert, random, TRIL and BatchIRL returns with the iterations and time, saves the model
+(``batchirl.zip``) and a plot of the IRL iterations (``iterations.png``, needs matplotlib).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import torch as th
+from stable_baselines3.common.evaluation import evaluate_policy
+
+from sb3_batchirl.data.bundled import BUNDLED_ENVS, load_demonstrations
+from sb3_batchirl.irl.batch_irl import BatchIRL
+
+
+def plot_iterations(model: BatchIRL, path: Path) -> bool:
+    """Feature-expectation distance and validation accuracy per IRL iteration; False without matplotlib."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return False
+    its = [row.iteration for row in model.history]
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(9, 3.2))
+    ax1.plot(its, [row.distance for row in model.history], "o-")
+    ax1.set(xlabel="IRL iteration (0 = TRIL)", ylabel=r"$\|\mu_E - \mu^{\pi_i}\|_2$ (DSFN)", yscale="log")
+    ax2.plot(its, [row.val_accuracy for row in model.history], "o-", color="C1")
+    if model.best_iteration is not None:
+        ax2.axvline(model.best_iteration, color="grey", ls="--", label="chosen iterate")
+        ax2.legend()
+    ax2.set(xlabel="IRL iteration (0 = TRIL)", ylabel="validation action accuracy")
+    for ax in (ax1, ax2):
+        ax.set_xticks(its)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Entry point of ``python -m sb3_batchirl quickstart``."""
+    parser = argparse.ArgumentParser(prog="python -m sb3_batchirl quickstart", description=__doc__.split("\n")[0])
+    parser.add_argument("--env", default="CartPole-v1", choices=BUNDLED_ENVS)
+    parser.add_argument("--n-trajectories", type=int, default=10)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--eval-episodes", type=int, default=20)
+    parser.add_argument("--out", default="runs/quickstart")
+    args = parser.parse_args(argv)
+    th.set_num_threads(1)  # small networks: one thread is fastest, and far faster on a busy machine
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    full = load_demonstrations(args.env)
+    buffer = full.subsample(args.n_trajectories, seed=args.seed)
+    print(f"{args.env}: {buffer.n_trajectories} expert trajectories, {buffer.n_transitions} transitions")
+    began = time.perf_counter()
+    model = BatchIRL("MlpPolicy", buffer, seed=args.seed, device="cpu", verbose=1).learn()
+    seconds = time.perf_counter() - began
+    model.save(out / "batchirl.zip")
+    env = gym.make(args.env)
+    env.reset(seed=10_000 + args.seed)
+    irl, irl_std = evaluate_policy(model, env, n_eval_episodes=args.eval_episodes)
+    tril, tril_std = evaluate_policy(model.tril, env, n_eval_episodes=args.eval_episodes)
+    print(f"\n| policy | return ({args.eval_episodes} episodes) |\n|---|---|")
+    print(f"| expert (bundled DQN) | {full.expert_return:.1f} |\n| random | {full.random_return:.1f} |")
+    print(f"| TRIL (pi_0) | {tril:.1f} ± {tril_std:.1f} |\n| BatchIRL (TRIL + DSFN) | {irl:.1f} ± {irl_std:.1f} |")
+    print(f"\nIRL iterations: {len(model.history) - 1} (chosen: {model.best_iteration}); learn time {seconds:.1f} s")
+    print(f"saved the model to {out / 'batchirl.zip'}")
+    if plot_iterations(model, out / "iterations.png"):
+        print(f"saved the iteration plot to {out / 'iterations.png'}")
+    else:
+        print("matplotlib is not installed: no plot (pip install 'sb3_batchirl[plots]')")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,158 @@
+"""BatchIRL end to end with tiny budgets: the SB3 API, save/load, determinism, stopping and bad input."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.logger import configure
+
+from sb3_batchirl import BatchIRL, DemonstrationBuffer, LearnedRewardWrapper, load_demonstrations
+
+TINY: dict[str, Any] = {
+    "n_iterations": 2,
+    "solver_steps": 60,
+    "tril_kwargs": {"max_steps": 200, "eval_interval": 100},
+    "estimator_kwargs": {"max_steps": 120, "eval_interval": 60},
+}
+
+
+@pytest.fixture(scope="module")
+def demos() -> DemonstrationBuffer:
+    full = load_demonstrations("MountainCar-v0", n_trajectories=4, seed=0)
+    return full
+
+
+@pytest.fixture(scope="module")
+def model(demos: DemonstrationBuffer) -> BatchIRL:
+    return BatchIRL("MlpPolicy", demos, seed=0, device="cpu", **TINY).learn()
+
+
+def test_learn_records_every_iteration(model: BatchIRL) -> None:
+    assert [row.iteration for row in model.history] == [0, 1, 2]
+    assert model.history[0].policy == "TRIL" and model.history[0].weights is None
+    for row in model.history[1:]:
+        assert len(row.weights) == len(row.mu) == model._feature_map.dim
+        assert np.linalg.norm(row.weights) == pytest.approx(1.0, abs=1e-6)
+        assert row.qp_status in ("optimal", "infeasible", "degenerate")
+        assert 0.0 <= row.val_accuracy <= 1.0
+    best = max(model.history[1:], key=lambda r: (r.val_accuracy, -r.iteration))
+    assert model.best_iteration == best.iteration
+    np.testing.assert_array_equal(model.weights, best.weights)
+
+
+def test_predict_and_evaluate_policy(model: BatchIRL) -> None:
+    env = gym.make("MountainCar-v0", max_episode_steps=30)
+    mean, _ = evaluate_policy(model, env, n_eval_episodes=1)
+    assert mean == -30.0
+    obs = model.buffer.flat()["observations"][:5]
+    actions, _ = model.predict(obs, deterministic=True)
+    assert actions.shape == (5,)
+    probs = model.iterate_policy(model.best_iteration)  # the chosen iterate acts like the model
+    np.testing.assert_array_equal(probs.predict(obs)[0], actions)
+    with pytest.raises(ValueError):
+        model.predict(np.zeros((5, 3), dtype=np.float32))
+
+
+def test_learned_reward_and_wrapper(model: BatchIRL) -> None:
+    reward = model.learned_reward
+    env = LearnedRewardWrapper(gym.make("MountainCar-v0"), reward)
+    obs, _ = env.reset(seed=0)
+    _, r, _, _, info = env.step(2)
+    assert r == pytest.approx(float(reward(obs[None], np.array([2]))[0]))
+    assert info["original_reward"] == -1.0
+
+
+def test_save_load_round_trip(model: BatchIRL, tmp_path: Path) -> None:
+    path = tmp_path / "irl.zip"
+    model.save(path)
+    loaded = BatchIRL.load(path, device="cpu")
+    obs = np.random.default_rng(0).uniform([-1.2, -0.07], [0.6, 0.07], size=(64, 2)).astype(np.float32)
+    np.testing.assert_array_equal(loaded.predict(obs)[0], model.predict(obs)[0])
+    zeros = np.zeros(64, dtype=np.int64)
+    np.testing.assert_array_equal(loaded.learned_reward(obs, zeros), model.learned_reward(obs, zeros))
+    assert [r.to_dict() for r in loaded.history] == [r.to_dict() for r in model.history]
+    assert loaded.best_iteration == model.best_iteration
+    np.testing.assert_array_equal(loaded.tril.predict(obs)[0], model.tril.predict(obs)[0])
+    # A fresh process (nothing cached) predicts the same actions.
+    code = (
+        "import numpy as np, sys; from sb3_batchirl import BatchIRL; "
+        f"m = BatchIRL.load({str(path)!r}, device='cpu'); "
+        "obs = np.load(sys.argv[1]); print(''.join(map(str, m.predict(obs)[0])))"
+    )
+    np.save(tmp_path / "obs.npy", obs)
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path / "obs.npy")], capture_output=True, text=True,
+                         check=True)  # fmt: skip
+    assert out.stdout.strip() == "".join(map(str, model.predict(obs)[0]))
+
+
+def test_same_seed_same_result(demos: DemonstrationBuffer, model: BatchIRL) -> None:
+    again = BatchIRL("MlpPolicy", demos, seed=0, device="cpu", **TINY).learn()
+    assert [r.weights for r in again.history] == [r.weights for r in model.history]
+    for key, value in model.policy.state_dict().items():
+        assert th.equal(value, again.policy.state_dict()[key]), key
+
+
+def test_callback_stops_and_logger_writes(demos: DemonstrationBuffer, tmp_path: Path) -> None:
+    class StopAfterFirst(BaseCallback):
+        def _on_step(self) -> bool:
+            return False
+
+    model = BatchIRL("MlpPolicy", demos, seed=1, device="cpu", **TINY)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(callback=StopAfterFirst())
+    assert len(model.history) == 2 and model.best_iteration == 1
+    assert "irl/val_accuracy" in (tmp_path / "progress.csv").read_text()
+
+
+def test_env_argument(demos: DemonstrationBuffer) -> None:
+    BatchIRL("MlpPolicy", demos, env=gym.make("MountainCar-v0"), device="cpu")
+    with pytest.raises(ValueError, match="do not match"):
+        BatchIRL("MlpPolicy", demos, env=gym.make("CartPole-v1"), device="cpu")
+    bundled = BatchIRL("MlpPolicy", env="Acrobot-v1", n_trajectories=3, device="cpu")  # bundled data of the env
+    assert bundled.buffer.n_trajectories == 3 and bundled.buffer.env_id == "Acrobot-v1"
+
+
+def test_bad_input(demos: DemonstrationBuffer) -> None:
+    with pytest.raises(TypeError, match="no_such_option"):
+        BatchIRL("MlpPolicy", demos, no_such_option=1)  # type: ignore[call-arg]
+    with pytest.raises(ValueError, match="weight_method"):
+        BatchIRL("MlpPolicy", demos, weight_method="magic")
+    with pytest.raises(ValueError, match="Discrete"):
+        BatchIRL("MlpPolicy", env=gym.make("Pendulum-v1"), buffer=demos)
+    with pytest.raises(ValueError, match="demonstrations"):
+        BatchIRL("MlpPolicy")
+
+
+def test_nan_stops_with_component_and_iteration(demos: DemonstrationBuffer, monkeypatch: pytest.MonkeyPatch) -> None:
+    from sb3_batchirl.dsfn.dsfn import DSFN
+
+    real = DSFN.evaluate
+    calls = {"n": 0}
+
+    def poisoned(self: DSFN, policy: Any, **kwargs: Any) -> Any:
+        result = real(self, policy, **kwargs)
+        calls["n"] += 1
+        if calls["n"] == 2:  # the first IRL iterate
+            return type(result)(**{**result.__dict__, "mu": np.full_like(result.mu, np.nan)})
+        return result
+
+    monkeypatch.setattr(DSFN, "evaluate", poisoned)
+    with pytest.raises(FloatingPointError, match=r"iteration 1.*dsfn"):
+        BatchIRL("MlpPolicy", demos, seed=0, device="cpu", **TINY).learn()
+
+
+def test_continuous_action_buffer_refused() -> None:
+    obs_space = spaces.Box(-1, 1, (2,), np.float32)
+    with pytest.raises(ValueError, match="Discrete"):
+        DemonstrationBuffer(obs_space, spaces.Box(-1, 1, (1,)), np.zeros((2, 2), np.float32), np.zeros(2, int),
+                            np.zeros((2, 2), np.float32), np.array([0, 1]), np.zeros(2))  # fmt: skip
