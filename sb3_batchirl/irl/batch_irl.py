@@ -193,7 +193,8 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         budget = self.n_iterations if total_timesteps is None else int(total_timesteps)
         custom_logger = self._custom_logger
         if not custom_logger:  # verbose 1 prints one line per iteration; SB3's log tables from verbose 2
-            self.set_logger(configure_logger(self.verbose - 1, self.tensorboard_log, tb_log_name, reset_num_timesteps))
+            quiet_tables = max(self.verbose - 1, 0)  # SB3 treats any verbose other than 0 as stdout
+            self.set_logger(configure_logger(quiet_tables, self.tensorboard_log, tb_log_name, reset_num_timesteps))
         total_timesteps, cb = self._setup_offline_learn(budget, callback, reset_num_timesteps, tb_log_name,
                                                         progress_bar)  # fmt: skip
         self._custom_logger = custom_logger
