@@ -4,7 +4,7 @@ Registered as gymnasium envs when :mod:`sb3_batchirl.envs` is imported:
 
 | id | change (default -> variant) |
 |---|---|
-| ``sb3_batchirl/CartPoleLongPole-v1`` | pole half-length 0.5 -> 1.0 m and pole mass 0.1 -> 0.2 kg (a longer, heavier pole) |
+| ``sb3_batchirl/CartPoleLongPole-v1`` | pole half-length 0.5 -> 1.0 m, pole mass 0.1 -> 0.2 kg |
 | ``sb3_batchirl/MountainCarWeak-v0`` | engine force 0.001 -> 0.0008 (a weaker engine: more swings needed) |
 | ``sb3_batchirl/AcrobotHeavy-v1`` | both link masses 1.0 -> 1.5 kg (heavier links) |
 
