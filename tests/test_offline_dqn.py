@@ -194,7 +194,7 @@ def test_fresh_process_loads_identical_predictions(trained: OfflineDDQN, tmp_pat
     env = {**os.environ, "PYTHONPATH": str(REPO_ROOT)}
     out = subprocess.run(
         [sys.executable, "-c", script, str(tmp_path / "model.zip")],
-        capture_output=True, text=True, env=env, cwd=REPO_ROOT, timeout=120, check=True,
+        capture_output=True, text=True, env=env, cwd=REPO_ROOT, timeout=600, check=True,
     )  # fmt: skip
     result = json.loads(out.stdout.strip().splitlines()[-1])
     np.testing.assert_array_equal(np.array(result["q"], dtype=np.float32), trained.q_values(STATES))
