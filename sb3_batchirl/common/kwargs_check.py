@@ -14,6 +14,8 @@ import typing
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
+from stable_baselines3.common.vec_env import VecEnv
+
 
 class KwargsError(ValueError):
     """A keyword argument is unknown or has the wrong type."""
@@ -64,7 +66,8 @@ def check_kwargs(func: Callable[..., Any], kwargs: Mapping[str, Any], where: str
     allowed = allowed_keys(func, exclude)
     target = func.__init__ if inspect.isclass(func) else func  # type: ignore[misc]
     try:
-        hints = typing.get_type_hints(target)
+        # SB3's GymEnv alias names "VecEnv" as a forward reference that the callee's module may not import.
+        hints = typing.get_type_hints(target, localns={"VecEnv": VecEnv})
     except (NameError, TypeError):
         hints = {}
     for key, value in kwargs.items():

@@ -11,6 +11,7 @@ from gymnasium import spaces
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.data.bundled import load_demonstrations
 from sb3_batchirl.features import StateActionFeatures
+from sb3_batchirl.zoo import resolve_activation
 
 ESTIMATORS = ("dsfn", "lstd_mu")
 FEATURES = ("tril", "handmade")
@@ -111,6 +112,8 @@ def make_estimator(
     if kind == "dsfn":
         from sb3_batchirl.dsfn.dsfn import DSFN
 
+        if isinstance(kwargs.get("activation_fn"), str):  # configs and saved models keep names, never classes
+            kwargs = {**kwargs, "activation_fn": resolve_activation(kwargs["activation_fn"])}
         return DSFN(train, feature_map, gamma=gamma, validation_buffer=val, seed=seed, device=device, **kwargs)
     if kind == "lstd_mu":
         from sb3_batchirl.baselines.lstd_mu import LSTDMu
