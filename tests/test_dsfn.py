@@ -87,7 +87,7 @@ def max_relative_error(estimate: np.ndarray, truth: np.ndarray) -> float:
 def test_matches_closed_form_successor_features(mode: str) -> None:
     features = onehot_features()
     truth = closed_form(NEXT_STATE, TERMINAL, TARGET_PROBS, all_phi(features, N_STATES))
-    dsfn = DSFN(tabular_buffer(), features, gamma=GAMMA, mode=mode, max_steps=2500, patience=100, seed=0, **FAST)
+    dsfn = DSFN(tabular_buffer(), features, gamma=GAMMA, mode=mode, max_steps=1200, patience=100, seed=0, **FAST)
     result = dsfn.evaluate(table_policy(TARGET_PROBS))
     states = np.repeat(np.arange(N_STATES), N_ACTIONS)
     estimate = dsfn.mu_sa(states, np.tile(np.arange(N_ACTIONS), N_STATES)).reshape(truth.shape)
@@ -117,7 +117,7 @@ def test_time_limit_ends_bootstrap_and_terminals_do_not(terminal: bool, mode: st
     phi = all_phi(features, 2)
     flip = np.array([[1, 1], [0, 0]])
     truth = phi if terminal else closed_form(flip, np.zeros((2, 2), dtype=bool), probs, phi)
-    dsfn = DSFN(_two_state_buffer(terminal), features, gamma=GAMMA, mode=mode, max_steps=2000, patience=100, seed=0,
+    dsfn = DSFN(_two_state_buffer(terminal), features, gamma=GAMMA, mode=mode, max_steps=1000, patience=100, seed=0,
                 **FAST)  # fmt: skip
     dsfn.evaluate(table_policy(probs))
     estimate = dsfn.mu_all(np.arange(2))
@@ -176,8 +176,8 @@ def test_seed_makes_it_deterministic_and_result_is_frozen() -> None:
 
 def test_warm_start_needs_fewer_steps() -> None:
     buffer, features = tabular_buffer(), onehot_features()
-    near = np.clip(TARGET_PROBS + np.array([0.05, -0.05]), 0.0, 1.0)
-    kwargs = {**FAST, "max_steps": 6000, "patience": 2, "tol": 0.05}
+    near = TARGET_PROBS + np.array([0.01, -0.01])  # a slightly different policy, as between IRL iterations
+    kwargs = {**FAST, "max_steps": 4000, "patience": 2, "tol": 0.05, "eval_interval": 100}
     warm = DSFN(buffer, features, gamma=GAMMA, seed=0, **kwargs)
     first = warm.evaluate(table_policy(TARGET_PROBS))
     again = warm.evaluate(table_policy(near), warm_start=True)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -38,7 +39,19 @@ from sb3_batchirl.experts import load_expert
 from sb3_batchirl.features import StateActionFeatures
 from sb3_batchirl.irl.feature_expectations import expert_feature_expectations, rollout_feature_sums
 
-COLUMNS = ("policy", "mode", "rel_err", "rel_err_surv", "gap_err", "norm", "mc_norm", "term", "steps", "seconds")
+COLUMNS = (
+    "policy",
+    "mode",
+    "rel_err",
+    "rel_err_surv",
+    "gap_err",
+    "norm",
+    "mc_norm",
+    "term",
+    "steps",
+    "seconds",
+    "steps/s",
+)
 
 
 def random_features(obs_dim: int, n_actions: int, width: int = 64, seed: int = 0) -> StateActionFeatures:
@@ -137,15 +150,16 @@ def run_mode(mode: str, train: DemonstrationBuffer, val: DemonstrationBuffer, ph
             result = dsfn_for().evaluate(policy, warm_start=True)
             row = {"policy": name, "mode": f"{mode}/{label}", **score(result.mu, truth[name], mu_expert)}
             row.update(steps=result.n_steps, seconds=result.train_seconds, converged=result.converged,
-                       off_support=result.off_support_mass, clipped=result.clipped_fraction)  # fmt: skip
+                       off_support=result.off_support_mass, clipped=result.clipped_fraction,
+                       **{"steps/s": result.n_steps / max(result.train_seconds, 1e-9)})  # fmt: skip
             rows.append(row)
             print(format_row(row), flush=True)
     return rows
 
 
 def format_row(row: dict[str, Any]) -> str:
-    cells = [f"{row[c]:.4f}" if isinstance(row[c], float) and c != "seconds" else str(row[c]) for c in COLUMNS]
-    cells[-1] = f"{row['seconds']:.1f}"
+    cells = [f"{row[c]:.4f}" if isinstance(row[c], float) else str(row[c]) for c in COLUMNS[:-2]]
+    cells += [f"{row['seconds']:.1f}", f"{row['steps/s']:.0f}"]
     return " | ".join(f"{cell:>12s}" for cell in cells)
 
 
@@ -191,8 +205,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     print(f"{args.env}: {args.n_trajectories} trajectories ({train.n_trajectories} train), d={phi.dim}; "
           f"mu_E (data) vs Monte Carlo: rel. error {mu_e_check:.2e}")  # fmt: skip
     print(" | ".join(f"{c:>12s}" for c in COLUMNS))
-    rows = [{"policy": name, "mode": "mu_E (trivial)", **score(mu_e, truth[name], mu_e), "steps": 0, "seconds": 0.0}
-            for name in policies]  # fmt: skip
+    rows = [{"policy": name, "mode": "mu_E (trivial)", **score(mu_e, truth[name], mu_e), "steps": 0, "seconds": 0.0,
+             "steps/s": 0.0} for name in policies]  # fmt: skip
     for row in rows:
         print(format_row(row))
     for mode in args.modes.split(","):
@@ -200,6 +214,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     report = {
         "env": args.env, "n_trajectories": args.n_trajectories, "gamma": args.gamma, "seed": args.seed,
         "feature_dim": phi.dim, "mu_e_vs_mc": mu_e_check, "rows": rows, "seconds": time.perf_counter() - began,
+        "load_average": os.getloadavg(), "threads": args.threads,
         "truth": {k: {"mu": v["mu"].tolist(), "mu_surv": v["mu_surv"].tolist(), "term": v["term"],
                       "episodes": v["episodes"]} for k, v in truth.items()},
     }  # fmt: skip

@@ -22,17 +22,18 @@ from sb3_batchirl.common.preprocessing import obs_array_to_tensor
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.dsfn.policies import (
     FeatureMap,
+    PolicyTables,
     SuccessorFeatureNetwork,
-    TransitionTensors,
-    feasible_box,
-    feature_range,
+    TargetRule,
+    mu_box,
+    policy_tables,
     support_loss,
     transition_tensors,
-    tree_backup_targets,
 )
 
 __all__ = ["DSFN", "MODES", "DSFNResult"]
 
+_MAX_CUTS = 3  # learning-rate cuts on a plateau: at most plateau_decay ** 3 of the base rate
 _ERROR_FLOOR = 1e-8  # relative squared validation error below which progress is not measurable in float32
 
 #: Per-mode defaults of the options left None. ``plain`` is the paper's estimator (Appendix Table 2: lr 3e-4,
@@ -74,25 +75,18 @@ class DSFNResult:
     history: tuple[tuple[int, float], ...]
 
 
-@dataclass
-class _Tables:
-    """Policy-dependent tensors of one split, computed once per evaluate call (the policy is fixed)."""
-
-    probs: th.Tensor  # (N, A) pi(. | s')
-    next_prob: th.Tensor  # (N, 1) pi(a_next | s'), 0 at trajectory ends
-    exp_phi: th.Tensor  # (N, d) E_{a' ~ pi} phi(s', a')
-
-
 class DSFN:
     """Deep Successor Feature Network: evaluates ``mu^pi`` of any fixed policy from expert demonstrations.
 
     For every transition ``(s, a, s')`` the paper's TD target (Eqn. 2) is ``phi(s, a)`` when ``s'`` is terminal and
     ``phi(s, a) + gamma * E_{a' ~ pi(s')} mu_target(s', a')`` otherwise (a time-limit cut bootstraps). Expert-only
     data has one action per state, so ``mu(s', a')`` for the actions ``pi`` takes off the data's support is never
-    fitted directly. ``mode="plain"`` is the paper's estimator. ``mode="robust"`` (default) uses tree-backup targets
-    along the data, learns only the continuation, clamps bootstraps to the feasible box and clips gradients;
-    measured on CartPole it converges many times faster and does not drift (``sb3_batchirl.benchmarks.dsfn_accuracy``).
-    Options left None take the mode's value from ``MODES``.
+    fitted directly. ``mode="plain"`` is the paper's estimator. ``mode="robust"`` (default) follows the data's own
+    continuation wherever ``pi`` agrees with it (tree-backup), learns only the continuation, clamps bootstraps and
+    estimates to the feasible box, clips gradients and cuts the step size on plateaus. On 10 CartPole trajectories it
+    reaches about 1% error on the expert in ~10k steps where plain needs 30k for 6%, and where plain diverges on a
+    policy wholly off the support (norm 1000 against a bound of 68) it stays bounded
+    (``python -m sb3_batchirl.benchmarks.dsfn_accuracy``). Options left None take the mode's value from ``MODES``.
 
     :param buffer: expert demonstrations to train on
     :param feature_map: ``StateActionFeatures``-like module with ``forward(obs, a)``, ``all_actions(obs)``,
@@ -117,10 +111,12 @@ class DSFN:
         toward ``phi(s, a') - phi(s, a_data) + stopgrad(mu(s, a_data))`` (one deviating step keeps the
         continuation). It biases every state toward the expert's continuation, covered or not, so it is off by default
     :param clip_targets: clamp bootstrapped values and the returned estimates to the feasible box of ``mu``
-        (see ``feasible_box``)
+        (see ``mu_box``)
     :param max_grad_norm: gradient-norm clip; ``inf`` for none
-    :param plateau_decay: learning-rate factor per validation check without progress (reset each call); 1 for none
-    :param refresh_interval: gradient steps between recomputations of the tree-backup target table
+    :param plateau_decay: learning-rate factor per validation check without progress (at most 3 in a row; reset
+        on progress and at each call); 1 for none
+    :param refresh_interval: gradient steps between full passes computing the tree-backup returns along the data
+        (the one-step bootstrap itself is always fresh from the target network)
     :param feature_bounds: ``(lo, hi)`` per-component bounds of ``phi``; default its range over the data
     :param num_threads: torch threads while training (these tiny networks run fastest on one); None keeps torch's
     :param device: torch device or ``"auto"``
@@ -184,19 +180,15 @@ class DSFN:
         if validation_buffer is not None:
             self.val = transition_tensors(validation_buffer, self.feature_map, self.device)
         self.raw_start_obs = buffer.flat()["observations"][buffer.traj_starts]
-        self.low, self.high = self._box(feature_bounds)
+        self.low, self.high = mu_box(
+            self.feature_map, th.cat([self.train.obs, self.train.next_obs]), gamma, feature_bounds
+        )
+        self.rule = TargetRule(self.gamma, self.trace, self.residual, self.clip_targets, self.low, self.high)
         self._arch = (tuple(int(n) for n in net_arch), activation_fn, float(opts["learning_rate"]), float(adam_eps))
         self._generator = th.Generator(device=self.device).manual_seed(self.seed)
         self._reset_networks()
 
     # ----- setup ---------------------------------------------------------------------------------
-    def _box(self, bounds: tuple[np.ndarray, np.ndarray] | None) -> tuple[th.Tensor, th.Tensor]:
-        if bounds is None:
-            low, high = feature_range(self.feature_map, th.cat([self.train.obs, self.train.next_obs]))
-        else:
-            low, high = (th.as_tensor(np.asarray(b), dtype=th.float32, device=self.device) for b in bounds)
-        return feasible_box(low.reshape(self.dim), high.reshape(self.dim), self.gamma)
-
     def _reset_networks(self) -> None:
         arch, activation, lr, eps = self._arch
         with th.random.fork_rng(devices=[]):  # seeded init without touching the global stream
@@ -211,59 +203,12 @@ class DSFN:
         except (RuntimeError, TypeError):
             self.optimizer = th.optim.Adam(self._params, lr=lr, eps=eps)
 
-    # ----- targets -------------------------------------------------------------------------------
-    def _tables(self, policy: Any, split: TransitionTensors, deterministic: bool) -> _Tables:
-        probs_np = action_probabilities(policy, split.raw_next_obs, self.n_actions, deterministic)
-        probs = th.as_tensor(probs_np, dtype=th.float32, device=self.device)
-        with th.no_grad():
-            exp_phi = self.feature_map.expected(split.next_obs, probs).float()
-        next_prob = probs.gather(1, split.next_actions.unsqueeze(1)) * split.next_known
-        return _Tables(probs=probs, next_prob=next_prob, exp_phi=exp_phi)
-
-    def _next_values(
-        self, net: nn.Module, split: TransitionTensors, tables: _Tables, idx: th.Tensor
-    ) -> tuple[th.Tensor, ...]:
-        """``V(s') = E_pi mu(s', .)`` and ``Q(s', a_next)``, both (B, d) in mu units, and the clamped count."""
-        out = net(split.next_obs[idx])
-        n_clamped = th.zeros((), device=self.device)
-        if self.clip_targets:
-            clamped = out.clamp(self.low, self.high)
-            n_clamped, out = (clamped != out).sum(), clamped
-        taken = out[th.arange(len(idx), device=self.device), split.next_actions[idx]]
-        value = (tables.probs[idx].unsqueeze(2) * out).sum(dim=1)
-        if self.residual:  # mu(s', a') = phi(s', a') + gamma * C(s', a')
-            value = tables.exp_phi[idx] + self.gamma * value
-            taken = split.phi_next[idx] + self.gamma * taken
-        return value, taken, n_clamped
-
-    @th.no_grad()
-    def _targets(
-        self, net: nn.Module, split: TransitionTensors, tables: _Tables, idx: th.Tensor | None = None
-    ) -> tuple:
-        """Targets ``G`` for rows ``idx`` (one-step) or for the whole split in order (tree-backup when ``trace``)."""
-        if idx is not None:
-            value, _, _ = self._next_values(net, split, tables, idx)
-            return split.phi[idx] + self.gamma * split.nonterminal[idx] * value, 0.0  # Eqn. 2 TD target
-        rows = th.arange(len(split.obs), device=self.device)
-        parts = [self._next_values(net, split, tables, chunk) for chunk in rows.split(8192)]
-        value, taken = th.cat([p[0] for p in parts]), th.cat([p[1] for p in parts])
-        clamped = float(sum(p[2] for p in parts)) / (len(rows) * self.n_actions * self.dim)
-        targets = tree_backup_targets(
-            split.phi, split.nonterminal, value, taken, tables.next_prob, self.gamma, self.trace, split.max_len
-        )  # trace 0 is Eqn. 2 exactly
-        return targets, clamped
-
-    def _predict(self, out: th.Tensor, split: TransitionTensors, idx: th.Tensor | slice) -> th.Tensor:
-        """``mu(s, a_data)`` in mu units from the network's (B, A, d) output on ``split.obs[idx]``."""
-        pred = out[th.arange(len(out), device=self.device), split.actions[idx]]
-        return split.phi[idx] + self.gamma * pred if self.residual else pred
-
     # ----- training ------------------------------------------------------------------------------
-    def _train_step(self, idx: th.Tensor, tables: _Tables, table: th.Tensor | None) -> None:
+    def _train_step(self, idx: th.Tensor, tables: PolicyTables, next_returns: th.Tensor | None) -> None:
         split = self.train
-        target = self._targets(self.target, split, tables, idx)[0] if table is None else table[idx]
+        target, _ = self.rule.targets(self.target, split, tables, idx, next_returns)
         out = self.network(split.obs[idx])
-        loss = nn.functional.mse_loss(self._predict(out, split, idx), target)  # Eqn. 2 loss L(theta, pi)
+        loss = nn.functional.mse_loss(self.rule.predict(out, split, idx), target)  # Eqn. 2 loss L(theta, pi)
         if self.support_weight > 0 and self.n_actions > 1:
             phi_all = None if self.residual else self.feature_map.all_actions(split.obs[idx]).float()
             loss = loss + self.support_weight * support_loss(out, split.actions[idx], phi_all)
@@ -276,15 +221,16 @@ class DSFN:
             th._foreach_lerp_(self._target_params, self._params, self.tau)
 
     @th.no_grad()
-    def _val_error(self, tables: _Tables) -> float:
+    def _val_error(self, tables: PolicyTables) -> float:
         """Validation error of the online network against its own targets, relative to their size."""
-        targets, _ = self._targets(self.network, self.val, tables)
-        pred = self._predict(self.network(self.val.obs), self.val, slice(None))
+        targets, _ = self.rule.targets(self.network, self.val, tables)
+        rows = th.arange(len(self.val.obs), device=self.device).split(8192)  # bounded memory on big splits
+        pred = th.cat([self.rule.predict(self.network(self.val.obs[r]), self.val, r) for r in rows])
         return float(((pred - targets) ** 2).sum() / (targets**2).sum().clamp_min(1e-12))
 
-    def _fit(self, tables: _Tables, val_tables: _Tables) -> tuple[int, bool, list[tuple[int, float]]]:
+    def _fit(self, tables: PolicyTables, val_tables: PolicyTables) -> tuple[int, bool, list[tuple[int, float]]]:
         """Train until the stopping rule fires or the budget ends: (steps, converged, history)."""
-        best, bad, steps, table = np.inf, 0, 0, None
+        best, bad, steps, next_returns = np.inf, 0, 0, None
         history: list[tuple[int, float]] = []
         self._set_lr(self._arch[2])
         while steps < self.max_steps and bad < self.patience:
@@ -292,9 +238,10 @@ class DSFN:
             batches = th.randint(len(self.train.obs), (chunk, self.batch_size), generator=self._generator,
                                  device=self.device)  # fmt: skip
             for idx in batches:
-                if self.trace > 0 and steps % self.refresh_interval == 0:
-                    table = self._targets(self.target, self.train, tables)[0]  # tree-backup table from the target
-                self._train_step(idx, tables, table)
+                if self.trace > 0 and steps % self.refresh_interval == 0:  # tree-backup returns from the target
+                    returns = self.rule.targets(self.target, self.train, tables)[0]
+                    next_returns = th.cat([returns[1:], th.zeros_like(returns[:1])])  # G of each row's successor
+                self._train_step(idx, tables, next_returns)
                 steps += 1
             history.append((steps, self._val_error(val_tables)))
             if self.verbose:
@@ -303,8 +250,9 @@ class DSFN:
             # the error is float32 round-off and "improvements" are noise.
             error = history[-1][1]
             best, bad = (error, 0) if _ERROR_FLOOR < error < best * (1.0 - self.tol) else (best, bad + 1)
-            if bad:  # on a plateau, smaller steps shrink the SGD noise left in the estimate
-                self._set_lr(self._arch[2] * self.plateau_decay**bad)
+            # On a plateau smaller steps shrink the SGD noise left in the estimate (at most 3 cuts, so a long
+            # patience cannot freeze training).
+            self._set_lr(self._arch[2] * self.plateau_decay ** min(bad, _MAX_CUTS))
         return steps, bad >= self.patience, history
 
     def _set_lr(self, lr: float) -> None:
@@ -328,11 +276,13 @@ class DSFN:
         try:
             if not warm_start:
                 self._reset_networks()
-            tables = self._tables(policy, self.train, deterministic)
-            val_tables = tables if self.val is self.train else self._tables(policy, self.val, deterministic)
+            tables = policy_tables(policy, self.train, self.feature_map, deterministic)
+            val_tables = (
+                tables if self.val is self.train else policy_tables(policy, self.val, self.feature_map, deterministic)
+            )
             steps, converged, history = self._fit(tables, val_tables)
             mu = self._start_value(policy, start_observations, deterministic)
-            clipped = self._targets(self.target, self.train, tables)[1]
+            clipped = self.rule.targets(self.target, self.train, tables)[1]
         finally:
             th.set_num_threads(threads)
         known = float(self.train.next_known.sum())
@@ -347,6 +297,26 @@ class DSFN:
             history=tuple(history),
         )
 
+    def training_state(self) -> dict[str, Any]:
+        """What warm-started :meth:`evaluate` calls continue from, as tensor state for a checkpoint: both networks,
+        the optimizer, the minibatch generator and the seed (used when ``warm_start=False`` re-initialises)."""
+        return {"network": self.network.state_dict(), "target": self.target.state_dict(),
+                "optimizer": self.optimizer.state_dict(), "generator": self._generator.get_state(),
+                "device_type": self._generator.device.type, "seed": self.seed}  # fmt: skip
+
+    def load_training_state(self, state: dict[str, Any]) -> None:
+        """Continue from :meth:`training_state` output of a DSFN built on the same data with the same options.
+
+        :raises ValueError: if it comes from another device type (a CUDA generator state cannot seed a CPU one)
+        """
+        if state["device_type"] != self._generator.device.type:
+            raise ValueError(f"the DSFN state was saved on {state['device_type']}, not {self._generator.device.type}")
+        self.seed = int(state["seed"])
+        self.network.load_state_dict(state["network"])
+        self.target.load_state_dict(state["target"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self._generator.set_state(state["generator"].cpu())
+
     def _start_value(self, policy: Any, start_observations: Any, deterministic: bool) -> np.ndarray:
         raw = self.raw_start_obs if start_observations is None else np.asarray(start_observations)
         probs = th.as_tensor(action_probabilities(policy, raw, self.n_actions, deterministic), dtype=th.float32)
@@ -359,10 +329,7 @@ class DSFN:
 
     @th.no_grad()
     def _mu_all(self, obs: th.Tensor) -> th.Tensor:
-        out = self.network(obs)
-        if self.clip_targets:  # projecting onto the feasible box can only move an estimate closer to the truth
-            out = out.clamp(self.low, self.high)
-        return self.feature_map.all_actions(obs).float() + self.gamma * out if self.residual else out
+        return self.rule.mu_all(self.network(obs), self.feature_map.all_actions(obs).float())
 
     def mu_all(self, observations: np.ndarray) -> np.ndarray:
         """(B, A, d) estimates ``mu(s, a)`` for every action at raw observations (B, *obs_shape)."""

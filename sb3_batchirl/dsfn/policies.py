@@ -18,14 +18,17 @@ import numpy as np
 import torch as th
 from torch import nn
 
+from sb3_batchirl.common.policies import action_probabilities
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 
 __all__ = [
     "FeatureMap",
+    "PolicyTables",
     "SuccessorFeatureNetwork",
+    "TargetRule",
     "TransitionTensors",
-    "feasible_box",
-    "feature_range",
+    "mu_box",
+    "policy_tables",
     "reverse_linear_scan",
     "support_loss",
     "transition_tensors",
@@ -112,27 +115,27 @@ class SuccessorFeatureNetwork(nn.Module):
         )
 
 
-def feasible_box(low: th.Tensor, high: th.Tensor, gamma: float) -> tuple[th.Tensor, th.Tensor]:
-    """Bounds of ``mu = sum_t gamma^t phi_t`` per component when every ``phi_t`` lies in ``[low, high]``.
-
-    A sum may stop after one step (a terminal state) or run forever, so both ``low`` and ``low / (1 - gamma)``
-    are reachable lower ends (and likewise for ``high``).
-    """
-    horizon = 1.0 / (1.0 - gamma)
-    return th.minimum(low, low * horizon), th.maximum(high, high * horizon)
-
-
 @th.no_grad()
-def feature_range(feature_map: FeatureMap, observations: th.Tensor, chunk: int = 4096) -> tuple[th.Tensor, th.Tensor]:
-    """Per-component min and max of ``phi(s, a)`` over the given states and every action, a chunk at a time."""
-    low: th.Tensor | None = None
-    high: th.Tensor | None = None
-    for obs in observations.split(chunk):
-        phi = feature_map.all_actions(obs).float().reshape(-1, feature_map.dim)
-        lo, hi = phi.min(dim=0).values, phi.max(dim=0).values
-        low, high = (lo, hi) if low is None or high is None else (th.minimum(low, lo), th.maximum(high, hi))
-    assert low is not None and high is not None, "no observations"
-    return low, high
+def mu_box(
+    feature_map: FeatureMap, observations: th.Tensor, gamma: float, bounds: tuple[Any, Any] | None = None
+) -> tuple[th.Tensor, th.Tensor]:
+    """Feasible box of ``mu = sum_t gamma^t phi_t``: per-component bounds when every ``phi_t`` lies in ``[lo, hi]``.
+
+    ``(lo, hi)`` are ``bounds`` if given, else the range of ``phi(s, a)`` over ``observations`` and every action
+    (computed a chunk at a time). A sum may stop after one step (a terminal state) or run forever, so both ``lo``
+    and ``lo / (1 - gamma)`` are reachable ends (likewise for ``hi``).
+    """
+    if bounds is None:
+        lows, highs = [], []
+        for obs in observations.split(4096):  # bounded memory: only one chunk of phi(s, .) at a time
+            phi = feature_map.all_actions(obs).float().reshape(-1, feature_map.dim)
+            lows.append(phi.min(dim=0).values)
+            highs.append(phi.max(dim=0).values)
+        low, high = th.stack(lows).min(dim=0).values, th.stack(highs).max(dim=0).values
+    else:
+        low, high = (th.as_tensor(np.asarray(b), dtype=th.float32, device=observations.device) for b in bounds)
+    low, high, horizon = low.reshape(feature_map.dim), high.reshape(feature_map.dim), 1.0 / (1.0 - gamma)
+    return th.minimum(low, low * horizon), th.maximum(high, high * horizon)
 
 
 def reverse_linear_scan(b: th.Tensor, c: th.Tensor, max_run: int | None = None) -> th.Tensor:
@@ -206,6 +209,7 @@ class TransitionTensors:
     phi_next: th.Tensor  # (N, d) phi(s', a_next) where known
     raw_next_obs: np.ndarray  # s' as the env gives it, for the policy
     max_len: int  # longest trajectory, bounds the tree-backup scan
+    n_actions: int
 
 
 def transition_tensors(buffer: DemonstrationBuffer, feature_map: FeatureMap, device: th.device) -> TransitionTensors:
@@ -227,7 +231,26 @@ def transition_tensors(buffer: DemonstrationBuffer, feature_map: FeatureMap, dev
         phi_next=phi_next,
         raw_next_obs=buffer.flat()["next_observations"],
         max_len=int(buffer.trajectory_lengths().max()),
+        n_actions=buffer.n_actions,
     )
+
+
+@dataclass
+class PolicyTables:
+    """Policy-dependent tensors of one split, computed once per evaluation (the policy is fixed)."""
+
+    probs: th.Tensor  # (N, A) pi(. | s')
+    next_prob: th.Tensor  # (N, 1) pi(a_next | s'), 0 at trajectory ends
+    exp_phi: th.Tensor  # (N, d) E_{a' ~ pi} phi(s', a')
+
+
+@th.no_grad()
+def policy_tables(policy: Any, split: TransitionTensors, feature_map: FeatureMap, deterministic: bool) -> PolicyTables:
+    """Ask ``policy`` once for ``pi(. | s')`` on every next state of ``split`` and derive what the targets need."""
+    probs_np = action_probabilities(policy, split.raw_next_obs, split.n_actions, deterministic)
+    probs = th.as_tensor(probs_np, dtype=th.float32, device=split.obs.device)
+    next_prob = probs.gather(1, split.next_actions.unsqueeze(1)) * split.next_known
+    return PolicyTables(probs=probs, next_prob=next_prob, exp_phi=feature_map.expected(split.next_obs, probs).float())
 
 
 def support_loss(out: th.Tensor, actions: th.Tensor, phi_all: th.Tensor | None = None) -> th.Tensor:
@@ -245,3 +268,83 @@ def support_loss(out: th.Tensor, actions: th.Tensor, phi_all: th.Tensor | None =
         prior = phi_all - phi_all[rows, actions].unsqueeze(1) + prior
     off = 1.0 - nn.functional.one_hot(actions, n_actions).to(out.dtype).unsqueeze(2)
     return (((out - prior) ** 2) * off).sum() / (len(actions) * (n_actions - 1) * dim)
+
+
+@dataclass(frozen=True)
+class TargetRule:
+    """How DSFN reads ``mu`` from the network and forms its targets.
+
+    :param gamma: discount factor
+    :param trace: tree-backup lambda (0: the one-step target of Eqn. 2)
+    :param residual: the network outputs the continuation ``C`` with ``mu(s, a) = phi(s, a) + gamma * C(s, a)``
+    :param clip: clamp outputs (``mu``, or ``C``, itself an expected ``mu``) to the feasible box ``[low, high]``
+    :param low: (d,) lower corner of the feasible box of ``mu``
+    :param high: (d,) upper corner
+    """
+
+    gamma: float
+    trace: float
+    residual: bool
+    clip: bool
+    low: th.Tensor
+    high: th.Tensor
+
+    def _clamp(self, out: th.Tensor) -> th.Tensor:
+        return out.clamp(self.low, self.high) if self.clip else out
+
+    def next_values(
+        self, net: nn.Module, split: TransitionTensors, tables: PolicyTables, idx: th.Tensor, count: bool = False
+    ) -> tuple[th.Tensor, th.Tensor, int]:
+        """``V(s') = E_pi mu(s', .)`` and ``Q(s', a_next)`` for rows ``idx``, both (B, d) in mu units; and, if
+        ``count``, how many output entries the box clamped."""
+        raw = net(split.next_obs[idx])
+        out = self._clamp(raw)
+        n_clamped = int((out != raw).sum()) if count else 0
+        taken = out[th.arange(len(idx), device=out.device), split.next_actions[idx]]
+        value = (tables.probs[idx].unsqueeze(2) * out).sum(dim=1)
+        if self.residual:  # mu(s', a') = phi(s', a') + gamma * C(s', a')
+            value = tables.exp_phi[idx] + self.gamma * value
+            taken = split.phi_next[idx] + self.gamma * taken
+        return value, taken, n_clamped
+
+    @th.no_grad()
+    def targets(
+        self,
+        net: nn.Module,
+        split: TransitionTensors,
+        tables: PolicyTables,
+        idx: th.Tensor | None = None,
+        next_returns: th.Tensor | None = None,
+    ) -> tuple[th.Tensor, float]:
+        """Targets for rows ``idx`` with a fresh bootstrap, or for the whole split in order; and the clamped share.
+
+        Rows get ``phi + gamma * nt * V(s')`` (Eqn. 2) plus, given ``next_returns`` (the tree-backup return of
+        each row's successor, from the last full pass), ``gamma * nt * trace * pi(a_next | s') * (G' - Q(s', a_next))``.
+        """
+        if idx is not None:
+            value, taken, _ = self.next_values(net, split, tables, idx)
+            nonterminal = split.nonterminal[idx]
+            target = split.phi[idx] + self.gamma * nonterminal * value  # Eqn. 2 TD target
+            if next_returns is not None:  # follow the data's own continuation where pi agrees with it
+                target = target + self.gamma * nonterminal * self.trace * tables.next_prob[idx] * (
+                    next_returns[idx] - taken
+                )
+            return target, 0.0
+        rows = th.arange(len(split.obs), device=split.obs.device)
+        parts = [self.next_values(net, split, tables, chunk, count=True) for chunk in rows.split(8192)]
+        value, taken = th.cat([p[0] for p in parts]), th.cat([p[1] for p in parts])
+        clamped = sum(p[2] for p in parts) / max(value.numel() * split.n_actions, 1)
+        returns = tree_backup_targets(
+            split.phi, split.nonterminal, value, taken, tables.next_prob, self.gamma, self.trace, split.max_len
+        )  # trace 0 is Eqn. 2 exactly
+        return returns, clamped
+
+    def predict(self, out: th.Tensor, split: TransitionTensors, idx: th.Tensor) -> th.Tensor:
+        """``mu(s, a_data)`` in mu units from the network's (B, A, d) output on ``split.obs[idx]`` (with gradient)."""
+        pred = out[th.arange(len(out), device=out.device), split.actions[idx]]
+        return split.phi[idx] + self.gamma * pred if self.residual else pred
+
+    def mu_all(self, out: th.Tensor, phi_all: th.Tensor) -> th.Tensor:
+        """(B, A, d) estimates from the network's output; projecting onto the box only moves them toward the truth."""
+        out = self._clamp(out)
+        return phi_all + self.gamma * out if self.residual else out
