@@ -13,7 +13,6 @@ BatchIRL's per-iteration MDP solver.
 
 from __future__ import annotations
 
-import copy
 import inspect
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -25,6 +24,7 @@ import torch as th
 from gymnasium import spaces
 
 from sb3_batchirl.data.buffer import DemonstrationBuffer
+from sb3_batchirl.zoo import deep_merge
 
 __all__ = [
     "BASELINE_FEATURES",
@@ -103,21 +103,6 @@ class RandomPolicy:
         start, size = int(self.action_space.start), int(self.action_space.n)
         actions = self._rng.integers(start, start + size, size=None if single else len(observation))
         return np.asarray(actions), None
-
-
-def deep_merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
-    """A copy of ``base`` with ``update`` written over it, nested mappings merged key by key.
-
-    :param base: the defaults
-    :param update: the values that win
-    """
-    out = copy.deepcopy(base)
-    for key, value in update.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = deep_merge(out[key], value)
-        else:
-            out[key] = copy.deepcopy(value)
-    return out
 
 
 def _batchirl_default(name: str) -> Any:
