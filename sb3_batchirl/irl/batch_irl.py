@@ -3,11 +3,16 @@
 Data flows one way: demonstrations -> TRIL (``pi_0`` and ``phi``) -> ``mu_E`` -> for each iteration:
 ``mu^{pi_i}`` off-policy (DSFN, or LSTD-mu for the baseline) -> max-margin QP -> ``w_i`` -> offline Double DQN on
 the relabelled data -> ``pi_{i+1}``. Nothing ever steps an environment.
+
+With ``checkpoint_path`` set, the run is checkpointed after TRIL and after every iteration, and
+``learn(resume_from=path)`` on a model built with the same data and arguments continues it bit-identically
+(:mod:`sb3_batchirl.irl.checkpoint`).
 """
 
 from __future__ import annotations
 
 import copy
+import os
 import time
 from typing import Any, ClassVar, TypeVar
 
@@ -18,12 +23,12 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.common.utils import configure_logger
 
-from sb3_batchirl.common.offline import OfflineLearnMixin, check_discrete_actions
+from sb3_batchirl.common.offline import OfflineLearnMixin, check_discrete_actions, decode_policy_kwargs
 from sb3_batchirl.common.policies import action_probabilities
-from sb3_batchirl.common.save_util import ModelFileError
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.features import StateActionFeatures
-from sb3_batchirl.irl.estimators import make_estimator, make_feature_map, rebuild_feature_map, resolve_demonstrations
+from sb3_batchirl.irl import checkpoint as ckpt
+from sb3_batchirl.irl.estimators import ESTIMATORS, FEATURES, make_estimator, make_feature_map, resolve_demonstrations
 from sb3_batchirl.irl.feature_expectations import expert_feature_expectations
 from sb3_batchirl.irl.max_margin import MarginSolution, max_margin_weights, projection_step
 from sb3_batchirl.irl.records import IRLIteration, distance
@@ -34,6 +39,24 @@ from sb3_batchirl.tril.tril import TRIL
 
 SelfBatchIRL = TypeVar("SelfBatchIRL", bound="BatchIRL")
 WEIGHT_METHODS = ("max_margin", "projection")
+_ESTIMATOR_NAMES = {"dsfn": "DSFN", "lstd_mu": "LSTD-mu"}  # component names in NaN/inf errors
+
+
+def _check_choices_and_tolerances(
+    policy: Any, weight_method: Any, estimator: Any, features: Any, *tolerances: Any
+) -> None:
+    """Refuse bad names and stopping thresholds when the model is built, not after TRIL has trained in learn()."""
+    if not (isinstance(policy, str) or (isinstance(policy, type) and issubclass(policy, BasePolicy))):
+        raise TypeError(f"policy must be a name such as 'MlpPolicy' or a policy class, got {policy!r}")
+    for name, value, allowed in (("weight_method", weight_method, WEIGHT_METHODS), ("estimator", estimator, ESTIMATORS),
+                                 ("features", features, FEATURES)):  # fmt: skip
+        if value not in allowed:
+            raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
+    for name, value in zip(("epsilon", "delta", "accuracy_change_tol"), tolerances, strict=True):
+        if isinstance(value, bool) or not isinstance(value, int | float | np.number):
+            raise TypeError(f"{name} must be a number, got {type(value).__name__} {value!r}")
+        if not value >= 0:  # NaN too: it would silently disable the stopping rule
+            raise ValueError(f"{name} must be >= 0, got {value}")
 
 
 class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
@@ -66,6 +89,9 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
     :param verbose: 0 quiet, 1 one line per IRL iteration
     :param seed: seeds the split, every network and every minibatch stream
     :param device: torch device or ``"auto"``
+    :param checkpoint_path: replace this file atomically after TRIL and after every IRL iteration, so that
+        ``learn(resume_from=checkpoint_path)`` on a model built with the same data and arguments continues a
+        killed run exactly (same seed: bit-identical weights and history); None writes no checkpoints
     :param _init_setup_model: build the networks now (``load`` passes False)
     """
 
@@ -96,10 +122,10 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         verbose: int = 0,
         seed: int | None = None,
         device: th.device | str = "auto",
+        checkpoint_path: str | os.PathLike[str] | None = None,
         _init_setup_model: bool = True,
     ) -> None:
-        if weight_method not in WEIGHT_METHODS:
-            raise ValueError(f"weight_method must be one of {WEIGHT_METHODS}, got {weight_method!r}")
+        _check_choices_and_tolerances(policy, weight_method, estimator, features, epsilon, delta, accuracy_change_tol)
         if not 0.0 < validation_fraction < 1.0 or not 0.0 <= gamma < 1.0 or n_iterations < 1 or solver_steps < 1:
             raise ValueError("need 0 < validation_fraction < 1, 0 <= gamma < 1, n_iterations >= 1, solver_steps >= 1")
         super().__init__(
@@ -124,6 +150,8 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         self.tril: TRIL | None = None
         self.mu_expert: np.ndarray | None = None
         self._feature_map: StateActionFeatures | None = None
+        self.checkpoint_path = checkpoint_path
+        self._writer = ckpt.CheckpointWriter(None, seeded=True)
         if _init_setup_model:
             if getattr(self, "observation_space", None) is None:
                 raise ValueError("BatchIRL needs demonstrations: pass buffer=... or an env with bundled data")
@@ -135,9 +163,13 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         self.set_random_seed(self.seed)
         behaviour = self.solver_kwargs.get("behaviour", "bcq")
         threshold = self.solver_kwargs.get("bcq_threshold", 0.3) if behaviour == "bcq" else None
-        self.policy = self.policy_class(  # type: ignore[assignment]
-            self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs, bcq_threshold=threshold
-        ).to(self.device)
+        kwargs = decode_policy_kwargs(self.policy_kwargs)  # names from a config ("tanh") as OfflineDDQN takes them
+        try:
+            policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **kwargs,
+                                       bcq_threshold=threshold)  # fmt: skip
+        except RuntimeError as err:  # torch's refusal of, e.g., a negative layer width
+            raise ValueError(f"policy_kwargs {self.policy_kwargs} do not build a policy: {err}") from err
+        self.policy = policy.to(self.device)  # type: ignore[assignment]
 
     @property
     def weights(self) -> np.ndarray:
@@ -177,70 +209,101 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         tb_log_name: str = "BatchIRL",
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
+        checkpoint_path: str | os.PathLike[str] | None = None,
+        resume_from: str | os.PathLike[str] | None = None,
     ) -> SelfBatchIRL:
         """Run the warm start and up to ``n_iterations`` IRL iterations; keep the best by validation accuracy.
 
         :param total_timesteps: most IRL iterations in this call (one "timestep" is one IRL iteration, since
-            nothing steps an env); None uses ``n_iterations``
+            nothing steps an env); None uses ``n_iterations``. When resuming: None, or the interrupted call's value
         :param callback: SB3 callback(s), called once per IRL iteration; returning False stops the loop
         :param log_interval: IRL iterations between logger dumps
         :param tb_log_name: tensorboard run name
-        :param reset_num_timesteps: start counting iterations from 0
+        :param reset_num_timesteps: start counting iterations from 0 (ignored when resuming)
         :param progress_bar: a progress bar over IRL iterations
+        :param checkpoint_path: checkpoint file of this call; default the constructor's ``checkpoint_path``,
+            else ``resume_from`` when resuming
+        :param resume_from: a checkpoint of an interrupted run of a model built with the same data and arguments
+            (on a fresh model: anything learned before is replaced); the run goes on from the checkpoint's last
+            finished step and ends as the uninterrupted run would have
+        :raises ModelFileError: ``resume_from`` is missing, damaged or not a BatchIRL checkpoint
+        :raises CheckpointMismatchError: it was written with other data, arguments, budget or device
+        :raises FloatingPointError: a NaN/inf loss or estimate, naming the iteration and the component
         """
         if self.buffer is None:
             raise ValueError("BatchIRL has no demonstrations: pass buffer=... when creating or loading it")
+        resume = None if resume_from is None else ckpt.read_checkpoint(resume_from)
         budget = self.n_iterations if total_timesteps is None else int(total_timesteps)
+        if resume is not None:
+            budget, reset_num_timesteps = resume.check_budget(total_timesteps), True
+        target = checkpoint_path or self.checkpoint_path or (resume.path if resume is not None else None)
+        self._writer = ckpt.CheckpointWriter(target, seeded=self.seed is not None)
         custom_logger = self._custom_logger
         if not custom_logger:  # verbose 1 prints one line per iteration; SB3's log tables from verbose 2
             quiet_tables = max(self.verbose - 1, 0)  # SB3 treats any verbose other than 0 as stdout
             self.set_logger(configure_logger(quiet_tables, self.tensorboard_log, tb_log_name, reset_num_timesteps))
-        total_timesteps, cb = self._setup_offline_learn(budget, callback, reset_num_timesteps, tb_log_name,
+        self._run_budget = budget
+        total = resume.header["total_timesteps"] if resume is not None else budget
+        total_timesteps, cb = self._setup_offline_learn(total, callback, reset_num_timesteps, tb_log_name,
                                                         progress_bar)  # fmt: skip
+        if resume is not None:
+            self.num_timesteps = self._num_timesteps_at_start = int(resume.header["num_timesteps"])
         self._custom_logger = custom_logger
         cb.on_training_start(locals(), globals())
         try:
-            self._run(total_timesteps, cb, log_interval)
+            self._run(total_timesteps, cb, log_interval, resume)
         finally:
             self._finish_offline_learn()
             cb.on_training_end()
         return self
 
-    def _run(self, total: int, callback: Any, log_interval: int) -> None:
+    def _run(self, total: int, callback: Any, log_interval: int, resume: ckpt.Checkpoint | None) -> None:
         train, val = self.buffer.split((1 - self.validation_fraction, self.validation_fraction), seed=self.seed)
-        self._train, self._val = train, val
+        self._train, self._val, self._fingerprint = train, val, ckpt.data_fingerprint(train, val)
+        if resume is not None:
+            resume.check_model(self)
+            resume.restore_run(self)
         if self.tril is None:  # Step 0: the TRIL warm start gives pi_0 and phi
-            self.tril = TRIL(train, val, seed=self.seed, device=self.device, **self.tril_kwargs).learn()
+            with ckpt.guard(0, "TRIL", self._writer):
+                self.tril = TRIL(train, val, seed=self.seed, device=self.device, **self.tril_kwargs).learn()
+            self._writer.write(self, "tril")
+        if resume is not None and resume.stage == "tril":
+            resume.restore_components(self)  # the global RNGs as they were right after TRIL
         fm = self._feature_map or make_feature_map(self.features, self.tril, train, self.observation_space, self.seed)
         # Step 1: mu_E, discounted per trajectory from its own start
         self.mu_expert = expert_feature_expectations(train, fm, self.gamma)
+        if not np.all(np.isfinite(self.mu_expert)):
+            raise FloatingPointError(f"BatchIRL iteration 0, feature map: mu_E is NaN/inf{self._writer.note()}")
         self._estimator = make_estimator(self.estimator, train, val, fm, self.gamma, self.seed, self.device,
                                          self.estimator_kwargs)  # fmt: skip
         self._solver = OfflineDDQN(self.policy_class, train, gamma=self.gamma, seed=self.seed, device=self.device,
                                    policy_kwargs=self.policy_kwargs, **self.solver_kwargs)  # fmt: skip
         self._feature_map = fm
+        if resume is not None and resume.stage == "iteration":
+            resume.restore_components(self)  # estimator, solver and RNGs as they were after the last iteration
+        stopped = resume is not None and resume.finished
         if not self.history:
             self._record(self._evaluate_policy(0, self.tril, time.perf_counter()))
-        while self.num_timesteps < total:
+            self._writer.write(self, "iteration")
+        while not stopped and self.num_timesteps < total:
             row = self._iteration(len(self.history))
             self._record(row)
             self.num_timesteps += 1
             callback.update_locals(locals())
             if self.num_timesteps % max(1, log_interval) == 0:
                 self._dump_offline_logs()
-            if not callback.on_step() or self._should_stop():
-                break
+            stopped = not callback.on_step() or self._should_stop()
+            self._writer.write(self, "iteration", stopped)
         self._select_best()
 
     def _iteration(self, i: int) -> IRLIteration:
         began = time.perf_counter()
-        solution = self._weights()  # Step 2: the max-margin QP over every earlier policy
+        with ckpt.guard(i, "QP", self._writer):
+            solution = self._weights()  # Step 2: the max-margin QP over every earlier policy
         reward = LearnedReward(self._feature_map, solution.w, self.observation_space, device=self.device)
         self._solver.reward_fn = reward  # Step 3: solve the MDP for R = w . phi, warm-started from pi_{i-1}
-        try:
+        with ckpt.guard(i, "OfflineDDQN", self._writer):
             self._solver.learn(self.solver_steps, reset_num_timesteps=False, log_interval=0)
-        except FloatingPointError as err:
-            raise FloatingPointError(f"BatchIRL iteration {i}, MDP solver: {err}") from err
         self.iterate_states.append({k: v.detach().clone() for k, v in self._solver.policy.state_dict().items()})
         row = self._evaluate_policy(i, self._solver, began)
         return IRLIteration(**{**row.to_dict(), "weights": solution.w.tolist(), "margin": solution.margin,
@@ -250,19 +313,26 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         mus = np.array([row.mu for row in self.history])
         assert self.mu_expert is not None
         if self.weight_method == "max_margin":
-            return max_margin_weights(self.mu_expert, mus)
-        mu_bar = None
-        for mu in mus:  # Abbeel & Ng's projection: replay the projections over the policies so far
-            w, mu_bar = projection_step(self.mu_expert, mu_bar, mu)
-        norm = float(np.linalg.norm(w))
-        status = "optimal" if norm > 1e-12 else "degenerate"
-        return MarginSolution(w=w / norm if norm > 1e-12 else w, margin=norm, status=status, message="projection")
+            solution = max_margin_weights(self.mu_expert, mus)
+        else:
+            mu_bar = None
+            for mu in mus:  # Abbeel & Ng's projection: replay the projections over the policies so far
+                w, mu_bar = projection_step(self.mu_expert, mu_bar, mu)
+            norm = float(np.linalg.norm(w))
+            status = "optimal" if norm > 1e-12 else "degenerate"
+            solution = MarginSolution(w=w / norm if norm > 1e-12 else w, margin=norm, status=status,
+                                      message="projection")  # fmt: skip
+        if not (np.all(np.isfinite(solution.w)) and np.isfinite(solution.margin)):
+            raise FloatingPointError(f"the {self.weight_method} weights or margin are NaN/inf ({solution.margin})")
+        return solution
 
     def _evaluate_policy(self, i: int, policy: Any, began: float) -> IRLIteration:
-        result = self._estimator.evaluate(policy, warm_start=True)
-        mu = np.asarray(result.mu, dtype=np.float64)
-        if not np.all(np.isfinite(mu)):
-            raise FloatingPointError(f"BatchIRL iteration {i}: the {self.estimator} estimate of mu is NaN/inf")
+        with ckpt.guard(i, _ESTIMATOR_NAMES.get(self.estimator, self.estimator), self._writer):
+            result = self._estimator.evaluate(policy, warm_start=True)
+            mu = np.asarray(result.mu, dtype=np.float64)
+            td_error = float(getattr(result, "val_td_error", 0.0))  # NaN once the DSFN loss has diverged
+            if not (np.all(np.isfinite(mu)) and np.isfinite(td_error)):
+                raise FloatingPointError(f"the {self.estimator} estimate of mu is NaN/inf (TD error {td_error})")
         assert self.mu_expert is not None
         flat = self._val.flat()
         probs = action_probabilities(policy, flat["observations"], self._val.n_actions)
@@ -333,18 +403,6 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         return tensors
 
     def _restore_state(self, header: dict[str, Any], tensors: dict[str, Any], path: Any) -> None:
-        super()._restore_state(header, tensors, path)
-        try:
-            self.history = [IRLIteration.from_dict(row) for row in header["history"]]
-            self.best_iteration = header["best_iteration"]
-            self.mu_expert = None if header["mu_expert"] is None else np.asarray(header["mu_expert"])
-            self.iterate_states = [tensors[f"iterate_{i}"] for i in range(1, len(self.history))]
-            if header["tril"] is not None:
-                self.tril = TRIL.from_archive_parts(header["tril"], tensors["tril"], self.device, str(path))
-            if "feature_map" in tensors:
-                self._feature_map = rebuild_feature_map(
-                    self.features, self.tril, header.get("env_id"), self.observation_space, self.action_space,
-                    self.seed, tensors["feature_map"],
-                )  # fmt: skip
-        except (KeyError, TypeError, ValueError, RuntimeError) as err:
-            raise ModelFileError(f"{path}: inconsistent BatchIRL file ({type(err).__name__}: {err})") from err
+        with ckpt.bad_file_errors(str(path), "inconsistent BatchIRL file"):  # crafted JSON: a bad file, not a crash
+            super()._restore_state(header, tensors, path)
+            ckpt.restore_model_file(self, header, tensors, str(path))

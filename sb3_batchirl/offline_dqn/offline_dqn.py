@@ -406,6 +406,27 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
         if rng.get("device_type") == self._generator.device.type:  # a CPU state cannot seed a CUDA generator
             self._generator.set_state(rng["minibatch"].cpu())
 
+    def training_state(self) -> dict[str, Any]:
+        """What a warm-started ``learn(..., reset_num_timesteps=False)`` depends on besides data and reward, as
+        tensor state for a checkpoint: networks, optimizer, minibatch generator and step counters."""
+        counters = {"num_timesteps": int(self.num_timesteps), "n_updates": int(self._n_updates),
+                    "progress_remaining": float(self._current_progress_remaining)}  # fmt: skip
+        return {"policy": self.policy.state_dict(), "optimizer": self.policy.optimizer.state_dict(),
+                **self._extra_tensor_state(), **counters}  # fmt: skip
+
+    def load_training_state(self, state: dict[str, Any]) -> None:
+        """Continue from :meth:`training_state` output of a model with the same spaces and hyperparameters.
+
+        :raises ValueError: if it comes from another device type (a CUDA generator state cannot seed a CPU one)
+        """
+        if state["rng"]["device_type"] != self._generator.device.type:
+            raise ValueError(f"the OfflineDDQN state was saved on {state['rng']['device_type']}, not this device")
+        self.policy.load_state_dict(state["policy"])
+        self.policy.optimizer.load_state_dict(state["optimizer"])
+        self._restore_extra_state(state)
+        self.num_timesteps, self._n_updates = int(state["num_timesteps"]), int(state["n_updates"])
+        self._current_progress_remaining = float(state["progress_remaining"])
+
     def _excluded_save_params(self) -> list[str]:
         own = "buffer validation_buffer reward_fn _data _val_data _generator _online_params _target_params _trainable"
         return [*super()._excluded_save_params(), *own.split(), "_train_callback", "_env_stub"]
