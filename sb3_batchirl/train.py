@@ -29,6 +29,8 @@ from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.zoo import ACTIVATIONS, ConfigError
 
 ALGO = "batchirl"
+RESUME_HELP = "continue a killed run in RUN_DIR from its checkpoint, with the arguments it was started with"
+CHECKPOINT = "checkpoint.zip"  # written after TRIL and after every IRL iteration; `--resume RUN_DIR` reads it
 HISTORY_COLUMNS = ("iteration", "policy", "distance", "val_accuracy", "margin", "qp_status", "seconds")
 DESCRIPTION = "Train BatchIRL from a zoo-style config; write the run in the zoo's log layout."
 NUM_THREADS_HELP = "torch threads (-1: torch's default); 1 is fastest for these small networks, on a busy CPU by far"
@@ -157,11 +159,18 @@ def run(args: argparse.Namespace) -> Path:
                          tensorboard_log=tb, **kwargs)  # fmt: skip
     except (ValueError, FileNotFoundError) as err:
         raise SystemExit(f"cannot build BatchIRL: {err}") from None
-    run_dir = new_run_dir(args.log_folder, args.env)
-    write_params(run_dir / args.env, hp, args)
+    if args.resume:
+        run_dir = Path(args.resume)
+    else:
+        run_dir = new_run_dir(args.log_folder, args.env)
+        write_params(run_dir / args.env, hp, args)
     if args.verbose >= 1:
         print(f"Log path: {run_dir}")
-    model.learn(total_timesteps=n_timesteps, progress_bar=args.progress)
+    checkpoint = run_dir / CHECKPOINT
+    # A run killed before its first checkpoint (during TRIL) has nothing to resume: it starts again.
+    resume_from = checkpoint if args.resume and checkpoint.is_file() else None
+    model.learn(total_timesteps=n_timesteps, progress_bar=args.progress, checkpoint_path=str(checkpoint),
+                resume_from=None if resume_from is None else str(resume_from))  # fmt: skip
     with activation_names(model):
         model.save(run_dir / f"{args.env}.zip")
     write_history(model, run_dir / "history.csv")
@@ -171,6 +180,19 @@ def run(args: argparse.Namespace) -> Path:
     if args.eval_episodes > 0:
         evaluate_on_env(model, args.env, args.eval_episodes, args.seed + 10_000, env_kwargs)
     return run_dir
+
+
+def resumed_args(run_dir: Path) -> argparse.Namespace:
+    """The arguments a killed run was started with (its ``args.yml``), to rebuild the same model and resume it."""
+    found = sorted(run_dir.glob("*/args.yml"))
+    if not run_dir.is_dir() or len(found) != 1:
+        raise SystemExit(f"--resume {run_dir}: not a run folder written by `train` (no single <env>/args.yml)")
+    saved = yaml.safe_load(found[0].read_text())
+    args = build_parser().parse_args([])
+    for key, value in saved.items():
+        setattr(args, key, value)
+    args.resume = str(run_dir)
+    return args
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -191,12 +213,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--device", default="auto", help="torch device (cpu, cuda, auto)")
     parser.add_argument("-P", "--progress", action="store_true", help="progress bar over IRL iterations (rich)")
     parser.add_argument("--num-threads", type=int, default=1, help=NUM_THREADS_HELP)
+    parser.add_argument("--resume", default=None, metavar="RUN_DIR", help=RESUME_HELP)
     return parser
 
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point of ``python -m sb3_batchirl train``."""
     args = build_parser().parse_args(argv)
+    if args.resume:
+        args = resumed_args(Path(args.resume))
     set_num_threads(args.num_threads)
     try:
         run(args)
