@@ -325,11 +325,6 @@ def test_from_trajectories(case: tuple[list[dict[str, Any]], list[str]], scratch
     assert_round_trip(buf, scratch / "trajectories.npz")
 
 
-@pytest.mark.xfail(
-    strict=True, raises=AttributeError,
-    reason="data/buffer.py from_trajectories reads t.rewards / len(t) of each item unchecked: a non-Trajectory item "
-    "(e.g. a dict) raises AttributeError instead of TypeError",
-)  # fmt: skip
 def test_from_trajectories_refuses_non_trajectories_with_type_error() -> None:
     with pytest.raises(TypeError):
         DemonstrationBuffer.from_trajectories([{"obs": np.zeros((2, 2)), "acts": [0]}], BOX, spaces.Discrete(3))
@@ -444,11 +439,6 @@ def test_mimic_csv_loader(case: tuple[list[list[str]], list[str], tuple[float, .
     assert_round_trip(buf, scratch / "mimic.npz")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="data/mimic.py _fit: a finite value whose square overflows (here HR = 1e200) makes the column's std inf, "
-    "which is kept, so the whole column silently normalises to 0 instead of being refused",
-)
 def test_mimic_huge_finite_value_is_refused_not_flattened(scratch: Path) -> None:
     rows = [["icustayid", "bloc", "died_in_hosp", "max_dose_vaso", *MIMIC_FEATURES]]
     rows += [["7", str(b), "0", "0.5", "1e200" if b == 1 else str(60 + b), "20", "1"] for b in (1, 2, 3)]
@@ -573,11 +563,6 @@ def test_batchirl_takes_activation_names_as_configs_write_them(small_buffer: Dem
     assert any(isinstance(m, nn.ReLU) for m in model.policy.q_net.modules())
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="offline_dqn/policies.py OfflineQPolicy accepts zero-width hidden layers (net_arch: [0]): the Q-network "
-    "silently degenerates to its output bias instead of the config being refused",
-)
 def test_zero_width_layer_is_refused(small_buffer: DemonstrationBuffer) -> None:
     with pytest.raises(ValueError, match="net_arch"):
         BatchIRL("MlpPolicy", small_buffer, device="cpu", policy_kwargs={"net_arch": [0]})

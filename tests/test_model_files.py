@@ -289,27 +289,15 @@ def _tampered_demos(files: dict[str, Any], tmp_path: Path, path: tuple[Any, ...]
     return tmp_path / "tampered.npz"
 
 
-_OFFLINE_BUG = "sb3_batchirl/common/offline.py OfflineLearnMixin.load builds the model outside its try: header values "
-_OFFLINE_BUG += "of the wrong type reach the constructor and escape as TypeError, not ModelFileError"
-_SPACE_BUG = "sb3_batchirl/common/save_util.py space_from_dict lets OverflowError (int of a huge or infinite number) "
-_SPACE_BUG += "escape; neither OfflineLearnMixin.load nor data/io.py load_buffer catches it"
-
-
-def _known_bug(reason: str, raises: type[Exception]) -> Any:
-    return pytest.mark.xfail(strict=True, raises=raises, reason=reason)
-
-
 @pytest.mark.parametrize(
     ("loader", "path", "value"),
     [
-        pytest.param("model", ("hyperparameters", "gamma"), "0.9", marks=_known_bug(_OFFLINE_BUG, TypeError)),
-        pytest.param("model", ("hyperparameters", "no_such_option"), 1, marks=_known_bug(_OFFLINE_BUG, TypeError)),
-        pytest.param("model", ("policy",), 1, marks=_known_bug(_OFFLINE_BUG, TypeError)),
-        pytest.param("model", ("action_space", "n"), 2**70, marks=_known_bug(_SPACE_BUG, OverflowError)),
-        pytest.param("demos", ("action_space", "n"), 2**70, marks=_known_bug(_SPACE_BUG, OverflowError)),
-        pytest.param(
-            "demos", ("observation_space", "shape", 0), float("inf"), marks=_known_bug(_SPACE_BUG, OverflowError)
-        ),
+        ("model", ("hyperparameters", "gamma"), "0.9"),  # fixed in OfflineLearnMixin.load
+        ("model", ("hyperparameters", "no_such_option"), 1),
+        ("model", ("policy",), 1),
+        ("model", ("action_space", "n"), 2**70),  # fixed in save_util.space_from_dict
+        ("demos", ("action_space", "n"), 2**70),
+        ("demos", ("observation_space", "shape", 0), float("inf")),
         ("model", ("num_timesteps",), None),  # fixed in BatchIRL._restore_state
         ("model", ("tril",), None),  # likewise: a TRIL feature map without its TRIL model
     ],

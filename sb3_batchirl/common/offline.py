@@ -39,6 +39,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_batchirl.common.save_util import ModelFileError, load_archive, save_archive, space_from_dict, space_to_dict
 from sb3_batchirl.data.buffer import DemonstrationBuffer
+from sb3_batchirl.data.io import DemonstrationFileError
 from sb3_batchirl.zoo import ACTIVATIONS, resolve_activation
 
 _ACTIVATION_NAMES = {cls: name for name, cls in ACTIVATIONS.items()}
@@ -362,11 +363,27 @@ class OfflineLearnMixin(BaseAlgorithm):
         hyper.update(overrides)
         hyper.pop(cls.data_argument, None)
         constructor: Any = cls
-        model = constructor(
-            policy, env=env, device=device, _init_setup_model=False, **{cls.data_argument: buffer}, **hyper
-        )
+        try:
+            model = constructor(
+                policy, env=env, device=device, _init_setup_model=False, **{cls.data_argument: buffer}, **hyper
+            )
+        except DemonstrationFileError:  # the buffer argument's own problem, already named
+            raise
+        except (TypeError, ValueError, KeyError, AttributeError, RuntimeError) as err:
+            raise ModelFileError(
+                f"{path}: its header does not build a {cls.__name__} ({type(err).__name__}: {err}); "
+                "the file is corrupted or was edited (check the overrides passed to load too)"
+            ) from err
         model._adopt_spaces(*saved_spaces)
-        model._setup_model()
+        try:
+            model._setup_model()
+        except DemonstrationFileError:
+            raise
+        except (TypeError, ValueError, KeyError, AttributeError, RuntimeError) as err:
+            raise ModelFileError(
+                f"{path}: its header does not build a {cls.__name__} policy ({type(err).__name__}: {err}); "
+                "the file is corrupted or was edited (check the overrides passed to load too)"
+            ) from err
         model._restore_state(header, tensors, path)
         for key, value in extra.items():
             setattr(model, key, value)

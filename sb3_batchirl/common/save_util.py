@@ -95,6 +95,8 @@ def space_from_dict(d: dict[str, Any]) -> spaces.Space:
             return spaces.Box(low=low, high=high, shape=shape, dtype=dtype)
         if kind == "Discrete":
             return spaces.Discrete(int(d["n"]), start=int(d["start"]), dtype=d.get("dtype", "int64"))
+    except OverflowError as err:  # int() of inf, or a size numpy cannot hold (e.g. n = 2**70)
+        raise ValueError(f"invalid {kind} space description {d!r}: a size or bound is out of range ({err})") from err
     except (KeyError, TypeError, ValueError) as err:
         raise ValueError(f"invalid {kind} space description {d!r}: {err}") from err
     raise ValueError(f"unknown space type {kind!r}; supported spaces: {_SUPPORTED_SPACES}")

@@ -184,6 +184,9 @@ class DemonstrationBuffer(ReplayBuffer):
         trajs = list(trajectories)
         if not trajs:
             raise ValueError("no trajectories given: a DemonstrationBuffer needs at least one")
+        for i, t in enumerate(trajs):
+            if not isinstance(t, Trajectory):
+                raise TypeError(f"trajectories[{i}] is a {type(t).__name__}, expected a Trajectory")
         with_rewards = [t.rewards is not None for t in trajs]
         if any(with_rewards) and not all(with_rewards):
             raise ValueError("some trajectories carry rewards and others do not; give rewards for all or none")

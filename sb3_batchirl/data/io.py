@@ -97,7 +97,7 @@ def load_buffer(path: str | Path, device: th.device | str = "auto") -> Demonstra
         raise DemonstrationFileError(f"{str(path)!r} lacks the arrays {missing}; it is truncated or not ours")
     try:
         return _rebuild(data, header, device)
-    except (ValueError, KeyError, TypeError, IndexError) as exc:
+    except (ValueError, KeyError, TypeError, IndexError, OverflowError) as exc:
         raise DemonstrationFileError(f"{str(path)!r} holds inconsistent data (corrupted?): {exc}") from exc
 
 

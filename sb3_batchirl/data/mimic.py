@@ -119,9 +119,18 @@ def _fit(
     kinds = tuple("binary" if c in BINARY_COLUMNS else "log" if c in LOG_COLUMNS else "z" for c in columns)
     warped = _warp(raw, kinds)
     binary = np.array([k == "binary" for k in kinds])
-    std = warped.std(axis=0)
+    with np.errstate(over="ignore", invalid="ignore"):  # overflow is detected below, per column
+        mean = warped.mean(axis=0)
+        std = warped.std(axis=0)
+    # A finite value whose square overflows (e.g. 1e200) gives an inf std that would flatten the column to 0.
+    broken = [c for c, m, s, b in zip(columns, mean, std, binary) if not b and not (np.isfinite(m) and np.isfinite(s))]
+    if broken:
+        raise ValueError(
+            f"columns {broken} hold values too large to normalise (their mean or std overflows float64); "
+            "check these columns for corrupt or wrongly-scaled values"
+        )
     std = np.where(binary | ~(std > 0), 1.0, std)  # a constant column stays finite instead of dividing by 0
-    mean = np.where(binary, 0.5, warped.mean(axis=0))
+    mean = np.where(binary, 0.5, mean)
     if bins is None:
         nonzero = doses[doses > 0]
         if nonzero.size == 0:

@@ -167,7 +167,7 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         try:
             policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **kwargs,
                                        bcq_threshold=threshold)  # fmt: skip
-        except RuntimeError as err:  # torch's refusal of, e.g., a negative layer width
+        except (RuntimeError, ValueError) as err:  # the policy's (or torch's) refusal of, e.g., a bad layer width
             raise ValueError(f"policy_kwargs {self.policy_kwargs} do not build a policy: {err}") from err
         self.policy = policy.to(self.device)  # type: ignore[assignment]
 

@@ -122,6 +122,12 @@ class OfflineQPolicy(BasePolicy):
         if bcq_threshold is not None and not 0.0 <= bcq_threshold <= 1.0:
             raise ValueError(f"bcq_threshold must be in [0, 1], got {bcq_threshold}")
         self.net_arch = list(DEFAULT_NET_ARCH if net_arch is None else net_arch)
+        bad = [w for w in self.net_arch if isinstance(w, bool) or not isinstance(w, int | np.integer) or w < 1]
+        if bad:
+            raise ValueError(
+                f"net_arch {self.net_arch} has layer widths {bad} that are not positive integers; "
+                f"give each hidden layer at least one unit (e.g. net_arch=[128, 128]), or [] for no hidden layer"
+            )
         self.activation_fn = activation_fn
         self.bcq_threshold = bcq_threshold
         self.obs_dim = flat_obs_dim(observation_space)
