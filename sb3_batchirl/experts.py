@@ -89,7 +89,7 @@ def evaluate_expert(model: Any, env_id: str, n_episodes: int = 50, seed: int = 0
     env = gym.make(env_id)
     env.reset(seed=seed)
     mean, std = evaluate_policy(model, env, n_eval_episodes=n_episodes, deterministic=True)
-    return float(mean), float(std)
+    return float(mean), float(std)  # type: ignore[arg-type]  # (mean, std) without return_episode_rewards
 
 
 def save_expert(model: DQN, path_stem: str | Path, meta: dict[str, Any]) -> None:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import torch as th
@@ -68,7 +69,9 @@ def main(argv: list[str] | None = None) -> None:
     env = gym.make(args.env)
     env.reset(seed=10_000 + args.seed)
     irl, irl_std = evaluate_policy(model, env, n_eval_episodes=args.eval_episodes)
-    tril, tril_std = evaluate_policy(model.tril, env, n_eval_episodes=args.eval_episodes)
+    assert model.tril is not None  # learn() trained it
+    tril_model: Any = model.tril  # SB3's PolicyPredictor protocol is stricter than TRIL.predict's annotations
+    tril, tril_std = evaluate_policy(tril_model, env, n_eval_episodes=args.eval_episodes)
     print(f"\n| policy | return ({args.eval_episodes} episodes) |\n|---|---|")
     print(f"| expert (bundled DQN) | {full.expert_return:.1f} |\n| random | {full.random_return:.1f} |")
     print(f"| TRIL (pi_0) | {tril:.1f} ± {tril_std:.1f} |\n| BatchIRL (TRIL + DSFN) | {irl:.1f} ± {irl_std:.1f} |")

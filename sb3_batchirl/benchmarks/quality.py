@@ -37,11 +37,11 @@ def _score(policy: Any, env_id: str, episodes: int, seed: int) -> float:
     env = gym.make(env_id)
     env.reset(seed=seed)
     mean, _ = evaluate_policy(policy, env, n_eval_episodes=episodes, deterministic=True)
-    return float(mean)
+    return float(mean)  # type: ignore[arg-type]  # a float without return_episode_rewards
 
 
 def _rel_error(estimate: np.ndarray, truth: np.ndarray) -> float:
-    return float(np.linalg.norm(estimate - truth) / max(np.linalg.norm(truth), 1e-12))
+    return float(np.linalg.norm(estimate - truth)) / max(float(np.linalg.norm(truth)), 1e-12)
 
 
 def _dsfn_accuracy(model: Any, env_id: str, seed: int) -> dict[str, float]:

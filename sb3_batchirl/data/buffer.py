@@ -64,6 +64,7 @@ class DemonstrationBuffer(ReplayBuffer):
         device: th.device | str = "auto",
     ) -> None:
         check_spaces(observation_space, action_space)
+        assert isinstance(action_space, spaces.Discrete)  # check_spaces raised otherwise
         acts = check_actions(actions, action_space)
         n = len(acts)
         if n == 0:

@@ -258,6 +258,7 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         return self
 
     def _run(self, total: int, callback: Any, log_interval: int, resume: ckpt.Checkpoint | None) -> None:
+        assert self.buffer is not None  # learn() checked
         train, val = self.buffer.split((1 - self.validation_fraction, self.validation_fraction), seed=self.seed)
         self._train, self._val, self._fingerprint = train, val, ckpt.data_fingerprint(train, val)
         if resume is not None:
@@ -276,7 +277,8 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
             raise FloatingPointError(f"BatchIRL iteration 0, feature map: mu_E is NaN/inf{self._writer.note()}")
         self._estimator = make_estimator(self.estimator, train, val, fm, self.gamma, self.seed, self.device,
                                          self.estimator_kwargs)  # fmt: skip
-        self._solver = OfflineDDQN(self.policy_class, train, gamma=self.gamma, seed=self.seed, device=self.device,
+        policy_class: Any = self.policy_class  # an OfflineQPolicy class: _setup_model built one
+        self._solver = OfflineDDQN(policy_class, train, gamma=self.gamma, seed=self.seed, device=self.device,
                                    policy_kwargs=self.policy_kwargs, **self.solver_kwargs)  # fmt: skip
         self._feature_map = fm
         if resume is not None and resume.stage == "iteration":
@@ -300,6 +302,7 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         began = time.perf_counter()
         with ckpt.guard(i, "QP", self._writer):
             solution = self._weights()  # Step 2: the max-margin QP over every earlier policy
+        assert self._feature_map is not None  # set by _run before the first iteration
         reward = LearnedReward(self._feature_map, solution.w, self.observation_space, device=self.device)
         self._solver.reward_fn = reward  # Step 3: solve the MDP for R = w . phi, warm-started from pi_{i-1}
         with ckpt.guard(i, "OfflineDDQN", self._writer):

@@ -128,7 +128,7 @@ def _solve_qp(solver: str, **problem: np.ndarray) -> np.ndarray | None:
         # Sparse-conversion notices and "solver exited with status ..." are expected; failure is reported via None.
         warnings.simplefilter("ignore")
         try:
-            x = qpsolvers.solve_qp(solver=solver, **problem, **options)
+            x = qpsolvers.solve_qp(solver=solver, **problem, **options)  # type: ignore[arg-type]
         except Exception:
             return None
     if x is None or not np.all(np.isfinite(x)):
@@ -189,9 +189,9 @@ def min_norm_point(points: ArrayLike, solver: str = "osqp") -> tuple[np.ndarray,
         return pts[0].copy(), lam
     # Scaling rows to unit max-norm keeps the QP well conditioned; lambda is invariant to the scale.
     scaled = pts / scale
-    lam = _solve_qp(solver, P=2.0 * scaled @ scaled.T, q=np.zeros(k), A=np.ones((1, k)), b=np.ones(1), lb=np.zeros(k))
-    if lam is None:
-        lam = _min_norm_fallback(scaled)
+    gram = 2.0 * scaled @ scaled.T
+    solved = _solve_qp(solver, P=gram, q=np.zeros(k), A=np.ones((1, k)), b=np.ones(1), lb=np.zeros(k))
+    lam = _min_norm_fallback(scaled) if solved is None else solved
     # Remove the solver's tiny bound violations so lam is an exact convex combination.
     lam = np.maximum(lam, 0.0)
     lam /= lam.sum()
