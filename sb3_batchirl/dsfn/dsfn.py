@@ -17,6 +17,7 @@ import torch as th
 from stable_baselines3.common.utils import get_device
 from torch import nn
 
+from sb3_batchirl.common.offline import torch_cpu_threads
 from sb3_batchirl.common.policies import action_probabilities
 from sb3_batchirl.common.preprocessing import obs_array_to_tensor
 from sb3_batchirl.data.buffer import DemonstrationBuffer
@@ -270,10 +271,8 @@ class DSFN:
         :param deterministic: greedy actions for SB3 policies
         :param start_observations: raw (n, *obs_shape) start states; default the training data's ``s_0``
         """
-        began, threads = time.perf_counter(), th.get_num_threads()
-        if self.num_threads is not None:
-            th.set_num_threads(self.num_threads)
-        try:
+        began = time.perf_counter()
+        with torch_cpu_threads(self.num_threads, self.device):
             if not warm_start:
                 self._reset_networks()
             tables = policy_tables(policy, self.train, self.feature_map, deterministic)
@@ -283,8 +282,6 @@ class DSFN:
             steps, converged, history = self._fit(tables, val_tables)
             mu = self._start_value(policy, start_observations, deterministic)
             clipped = self.rule.targets(self.target, self.train, tables)[1]
-        finally:
-            th.set_num_threads(threads)
         known = float(self.train.next_known.sum())
         return DSFNResult(
             mu=mu,

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +19,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.utils import get_device
 from torch import nn
 
+from sb3_batchirl.common.offline import torch_cpu_threads
 from sb3_batchirl.common.preprocessing import flat_obs_dim
 from sb3_batchirl.common.save_util import ModelFileError, load_archive, save_archive, space_from_dict, space_to_dict
 from sb3_batchirl.common.type_aliases import DemoTensors
@@ -180,7 +180,7 @@ class TRIL:
             raise RuntimeError("this TRIL model was loaded without data; build TRIL(buffer) to train")
         self.stopped_early = False
         self.network.train()
-        with _torch_threads(self.cpu_threads, self.device):
+        with torch_cpu_threads(self.cpu_threads, self.device):
             best_state = self._train_loop(self._train_data, self._val_data)
         if best_state is not None:
             self.network.load_state_dict(best_state)
@@ -351,15 +351,6 @@ def _adam(network: nn.Module, lr: float, eps: float) -> th.optim.Adam:
         return th.optim.Adam(network.parameters(), lr=lr, eps=eps)
 
 
-@contextlib.contextmanager
-def _torch_threads(n: int | None, device: th.device) -> Iterator[None]:
-    previous = th.get_num_threads()
-    if n is not None and device.type == "cpu":
-        th.set_num_threads(n)
-    try:
-        yield
-    finally:
-        th.set_num_threads(previous)
 
 
 def _as_demo_buffer(buffer: Any, name: str) -> DemonstrationBuffer:
