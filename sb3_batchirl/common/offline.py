@@ -212,6 +212,20 @@ class PatienceStopper:
         return self.bad_checks >= self.patience
 
 
+@contextmanager
+def _header_errors(path: Any, what: str) -> Iterator[None]:
+    """Turn a failure to build ``what`` from a saved header into a ``ModelFileError`` naming the file."""
+    try:
+        yield
+    except DemonstrationFileError:  # the buffer argument's own problem, already named
+        raise
+    except (TypeError, ValueError, KeyError, AttributeError, RuntimeError) as err:
+        raise ModelFileError(
+            f"{path}: its header does not build a {what} ({type(err).__name__}: {err}); "
+            "the file is corrupted or was edited (check the overrides passed to load too)"
+        ) from err
+
+
 class OfflineLearnMixin(BaseAlgorithm):
     """Offline ``learn`` plumbing and safe save/load for an SB3 algorithm; put it first among the bases.
 
@@ -363,27 +377,13 @@ class OfflineLearnMixin(BaseAlgorithm):
         hyper.update(overrides)
         hyper.pop(cls.data_argument, None)
         constructor: Any = cls
-        try:
+        with _header_errors(path, cls.__name__):
             model = constructor(
                 policy, env=env, device=device, _init_setup_model=False, **{cls.data_argument: buffer}, **hyper
             )
-        except DemonstrationFileError:  # the buffer argument's own problem, already named
-            raise
-        except (TypeError, ValueError, KeyError, AttributeError, RuntimeError) as err:
-            raise ModelFileError(
-                f"{path}: its header does not build a {cls.__name__} ({type(err).__name__}: {err}); "
-                "the file is corrupted or was edited (check the overrides passed to load too)"
-            ) from err
         model._adopt_spaces(*saved_spaces)
-        try:
+        with _header_errors(path, f"{cls.__name__} policy"):
             model._setup_model()
-        except DemonstrationFileError:
-            raise
-        except (TypeError, ValueError, KeyError, AttributeError, RuntimeError) as err:
-            raise ModelFileError(
-                f"{path}: its header does not build a {cls.__name__} policy ({type(err).__name__}: {err}); "
-                "the file is corrupted or was edited (check the overrides passed to load too)"
-            ) from err
         model._restore_state(header, tensors, path)
         for key, value in extra.items():
             setattr(model, key, value)
