@@ -206,7 +206,7 @@ def test_same_seed_same_weights() -> None:
     for (name, x), y in zip(a.policy.state_dict().items(), b.policy.state_dict().values()):
         th.testing.assert_close(x, y, rtol=0, atol=0, msg=name)
     c = OfflineDDQN("MlpPolicy", _covering_buffer(), behaviour="bcq", **{**FAST, "seed": 1}).learn(40)
-    assert not th.equal(a.q_net[0].weight, c.q_net[0].weight)
+    assert not th.equal(a.q_net[1].weight, c.q_net[1].weight)
 
 
 def test_logger_writes_csv(tmp_path: Path) -> None:
@@ -276,6 +276,28 @@ def test_wrong_observation_shape_is_a_clear_error() -> None:
 def test_nan_loss_raises_floating_point_error() -> None:
     model = OfflineDDQN("MlpPolicy", _covering_buffer(), **FAST)
     with th.no_grad():
-        model.q_net[0].weight[0, 0] = float("nan")
+        model.q_net[1].weight[0, 0] = float("nan")  # [0] is the input standardiser
     with pytest.raises(FloatingPointError, match=r"NaN/inf loss at gradient step 1$"):
         model.learn(5)
+
+
+def test_inputs_are_standardised_by_the_first_training_data(tmp_path: Path) -> None:
+    from sb3_batchirl.data.bundled import load_demonstrations
+
+    data = load_demonstrations("MountainCar-v0")
+    first, second = data.subsample(2, seed=0), data.subsample(2, seed=1)
+    model = OfflineDDQN("MlpPolicy", first, behaviour="bcq", **FAST).learn(5)
+    obs = th.as_tensor(first.flat()["observations"], dtype=th.float32)
+    scaler = model.q_net[0]
+    th.testing.assert_close(scaler.mean, obs.mean(dim=0))
+    th.testing.assert_close(scaler.std, obs.std(dim=0, unbiased=False))
+    assert model.policy.behaviour_net[0] is scaler and model.q_net_target[0] is scaler  # one shared scale
+    mean = scaler.mean.clone()
+    model.set_buffer(second)  # warm-started training on new data keeps the scale its weights know
+    model.learn(5)
+    th.testing.assert_close(model.q_net[0].mean, mean, rtol=0, atol=0)
+    loaded = _save_and_reload(model, tmp_path / "model")
+    th.testing.assert_close(loaded.q_net[0].mean, mean, rtol=0, atol=0)
+    assert bool(loaded.q_net[0].fitted)
+    raw = OfflineDDQN("MlpPolicy", first, **{**FAST, "policy_kwargs": {"normalize_observations": False}})
+    assert isinstance(raw.q_net[0], th.nn.Linear)

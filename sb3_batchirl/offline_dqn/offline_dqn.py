@@ -74,7 +74,8 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
     :param cpu_threads: torch intra-op threads while learning on CPU (restored afterwards); small networks run
         fastest on one. None keeps torch's setting
     :param policy_kwargs: for the policy: ``net_arch`` (default [128, 128]), ``activation_fn`` (default
-        ``nn.Tanh``), ``optimizer_class``, ``optimizer_kwargs`` (default ``{"eps": 1e-4}``), per paper Table 2
+        ``nn.Tanh``), ``optimizer_class``, ``optimizer_kwargs`` (default ``{"eps": 1e-4}``), per paper Table 2, and
+        ``normalize_observations`` (default True: inputs standardised by the first training data's statistics)
     :param tensorboard_log: tensorboard folder (None: no tensorboard)
     :param verbose: 0 silent, 1 log to stdout
     :param seed: seeds network initialisation and minibatch sampling
@@ -159,6 +160,7 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
         if self.buffer is None:
             raise ValueError("OfflineDDQN has no data: pass buffer=... (or call set_buffer) before learn()")
         t = self.buffer.to_tensors(self.device)
+        self.policy.fit_observation_scale(t.observations)
         rewards = relabel_rewards(self.buffer, self.reward_fn, self.device)
         packed = th.cat([t.observations, t.next_observations, rewards[:, None], t.terminals[:, None]], dim=1)
         self._data = (packed.contiguous(), t.actions)

@@ -20,7 +20,7 @@ from stable_baselines3.common.torch_layers import create_mlp
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
-from sb3_batchirl.common.preprocessing import flat_obs_dim, flatten_obs, obs_array_to_tensor
+from sb3_batchirl.common.preprocessing import Standardize, flat_obs_dim, flatten_obs, obs_array_to_tensor
 
 #: Defaults from the paper's appendix Table 2 (DQN column): 2 x 128 tanh, Adam eps 1e-4.
 DEFAULT_NET_ARCH = (128, 128)
@@ -90,6 +90,8 @@ class OfflineQPolicy(BasePolicy):
     :param activation_fn: activation between hidden layers (default ``nn.Tanh``, paper Table 2)
     :param bcq_threshold: if not None, build a behaviour network and mask actions whose probability
         ratio to the most likely action is below this value (discrete BCQ); None for no mask
+    :param normalize_observations: standardise inputs by the training data's mean and std (set once, by
+        ``OfflineDDQN`` when it first sees data; stored with the weights)
     :param optimizer_class: optimizer of all trainable networks (default Adam)
     :param optimizer_kwargs: its keyword arguments, learning rate excluded (default ``{"eps": 1e-4}``)
     """
@@ -104,6 +106,7 @@ class OfflineQPolicy(BasePolicy):
         net_arch: list[int] | None = None,
         activation_fn: type[nn.Module] = nn.Tanh,
         bcq_threshold: float | None = None,
+        normalize_observations: bool = True,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
     ) -> None:
@@ -130,14 +133,25 @@ class OfflineQPolicy(BasePolicy):
             )
         self.activation_fn = activation_fn
         self.bcq_threshold = bcq_threshold
+        self.normalize_observations = bool(normalize_observations)
         self.obs_dim = flat_obs_dim(observation_space)
         self.n_actions = int(action_space.n)
         self._build(lr_schedule)
 
     def _make_mlp(self) -> nn.Sequential:
-        return nn.Sequential(*create_mlp(self.obs_dim, self.n_actions, self.net_arch, self.activation_fn))
+        layers = create_mlp(self.obs_dim, self.n_actions, self.net_arch, self.activation_fn)
+        # Every network shares the one standardiser: unscaled inputs (MountainCar's velocity is ~1e-2) would
+        # leave tanh units blind to a dimension.
+        return nn.Sequential(self.obs_scaler, *layers) if self.normalize_observations else nn.Sequential(*layers)
+
+    def fit_observation_scale(self, flat_obs: th.Tensor) -> None:
+        """Standardise inputs by the mean and std of (B, obs_dim) training observations, the first time only:
+        a warm-started or loaded model keeps the scale its weights were trained with."""
+        if self.normalize_observations and not bool(self.obs_scaler.fitted):
+            self.obs_scaler.fit(flat_obs)
 
     def _build(self, lr_schedule: Schedule) -> None:
+        self.obs_scaler = Standardize(self.obs_dim)
         self.q_net = self._make_mlp()
         self.q_net_target = self._make_mlp()
         self.q_net_target.load_state_dict(self.q_net.state_dict())
@@ -192,6 +206,7 @@ class OfflineQPolicy(BasePolicy):
             net_arch=self.net_arch,
             activation_fn=self.activation_fn,
             bcq_threshold=self.bcq_threshold,
+            normalize_observations=self.normalize_observations,
             lr_schedule=self._dummy_schedule,
             optimizer_class=self.optimizer_class,
             optimizer_kwargs=self.optimizer_kwargs,
