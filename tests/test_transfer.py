@@ -1,0 +1,176 @@
+"""The reward-transfer benchmark: reward modes, shaping, zoo configs, resuming, and a tiny end-to-end run."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.env_util import make_vec_env
+from torch import nn
+
+from sb3_batchirl.benchmarks import transfer
+from sb3_batchirl.benchmarks import transfer_plots as results
+from sb3_batchirl.data.bundled import load_demonstrations
+from sb3_batchirl.features import StateActionFeatures
+from sb3_batchirl.rewards import LearnedReward, LearnedRewardVecEnvWrapper
+from sb3_batchirl.zoo import ConfigError
+
+th.set_num_threads(1)  # the machine's cores are shared
+
+
+def random_reward(obs_dim: int, n_actions: int, seed: int = 0) -> LearnedReward:
+    """``w . phi(s, a)`` with a random tanh feature layer and random unit ``w``."""
+    gen = th.Generator().manual_seed(seed)
+    layer = nn.Linear(obs_dim, 6)
+    with th.no_grad():
+        layer.weight.copy_(th.randn(6, obs_dim, generator=gen))
+    features = StateActionFeatures(nn.Sequential(layer, nn.Tanh()), 6, n_actions, state_norm_bound=math.sqrt(6))
+    w = np.random.default_rng(seed).normal(size=features.dim)
+    box = spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
+    return LearnedReward(features, w / np.linalg.norm(w), box)
+
+
+@pytest.fixture(scope="module")
+def cartpole_demos():
+    return load_demonstrations("CartPole-v1").subsample(3, seed=0)
+
+
+def test_parse_mode() -> None:
+    assert transfer.parse_mode("state_action") == ("state_action", frozenset())
+    assert transfer.parse_mode("normalised") == ("state_action", frozenset({"normalised"}))
+    assert transfer.parse_mode("state_max+signed+shaped") == ("state_max", frozenset({"signed", "shaped"}))
+    for bad in ("", "state_only+state_max", "normalised+normalised", "nonsense", "state_only+"):
+        with pytest.raises(ValueError):
+            transfer.parse_mode(bad)
+
+
+def test_base_modes_are_mean_and_max_over_actions(cartpole_demos) -> None:
+    learned = random_reward(4, 2)
+    flat = cartpole_demos.flat()
+    obs, acts = flat["observations"][:50], flat["actions"][:50]
+    table = learned.all_actions(obs)
+    for base, want in (("state_action", learned(obs, acts)), ("state_only", table.mean(axis=1)),
+                       ("state_max", table.max(axis=1))):  # fmt: skip
+        reward, shaped = transfer.make_reward(learned, base, cartpole_demos)
+        got = reward(obs, acts)
+        assert got.shape == (50,) and got.dtype == np.float32 and not shaped
+        np.testing.assert_allclose(got, want, rtol=1e-6)
+    state_only, _ = transfer.make_reward(learned, "state_only", cartpole_demos)
+    np.testing.assert_array_equal(state_only(obs, acts), state_only(obs, 1 - acts))  # the action does not matter
+    with pytest.raises(ValueError):
+        state_only(obs, acts[:10])
+
+
+@pytest.mark.parametrize("base", transfer.BASES)
+def test_normalised_is_standard_on_the_demonstrations(base: str, cartpole_demos) -> None:
+    reward, _ = transfer.make_reward(random_reward(4, 2), f"{base}+normalised", cartpole_demos)
+    flat = cartpole_demos.flat()
+    values = reward(flat["observations"], flat["actions"]).astype(np.float64)
+    assert abs(values.mean()) < 1e-5 and abs(values.std() - 1.0) < 1e-5
+
+
+def test_signed_follows_how_the_demonstrations_end(cartpole_demos) -> None:
+    # CartPole's expert is cut by the time limit (survival pays: R >= 0); MountainCar's reaches the goal (R <= 0).
+    mountain = load_demonstrations("MountainCar-v0").subsample(3, seed=0)
+    for demos, obs_dim, sign in ((cartpole_demos, 4, 1.0), (mountain, 2, -1.0)):
+        reward, _ = transfer.make_reward(random_reward(obs_dim, demos.n_actions), "signed", demos)
+        flat = demos.flat()
+        values = sign * reward(flat["observations"], flat["actions"])
+        assert values.min() == pytest.approx(0.0, abs=1e-5) and values.max() > 0.1
+
+
+def test_potential_shaping_adds_the_discounted_potential_difference() -> None:
+    gamma, potential = 0.9, (lambda obs: np.asarray(obs)[:, 2] * 10.0)  # pole angle
+    zero = lambda obs, acts: np.zeros(len(obs), dtype=np.float32)  # noqa: E731
+    venv = transfer.PotentialShaping(LearnedRewardVecEnvWrapper(make_vec_env("CartPole-v1", 2, seed=0), zero),
+                                     potential, gamma)  # fmt: skip
+    obs, ended = venv.reset(), 0
+    for _ in range(60):
+        nxt, rewards, dones, infos = venv.step(np.ones(2, dtype=np.int64))  # always push right: the pole falls
+        for i in range(2):
+            if not dones[i]:
+                after = potential(nxt[i][None])[0]
+            elif infos[i].get("TimeLimit.truncated", False):  # cut by the limit: s' still counts
+                after = potential(infos[i]["terminal_observation"][None])[0]
+            else:  # a true termination: Phi(absorbing) = 0
+                after = 0.0
+            assert rewards[i] == pytest.approx(gamma * after - potential(obs[i][None])[0], abs=1e-5)
+            ended += int(dones[i])
+        obs = nxt
+    assert ended >= 2  # terminations were exercised
+
+
+def test_agent_config_takes_the_zoo_entry_and_scales_it() -> None:
+    full = transfer.agent_config("dqn", "CartPole-v1")
+    assert full["n_timesteps"] == 50_000 and full["kwargs"]["learning_starts"] == 1000
+    assert full["kwargs"]["policy_kwargs"] == {"net_arch": [256, 256]}
+    small = transfer.agent_config("dqn", "CartPole-v1", scale=0.01)
+    assert small["n_timesteps"] == 500 and small["kwargs"]["learning_starts"] == 100  # still trains
+    ppo = transfer.agent_config("ppo", "sb3_batchirl/MountainCarWeak-v0")  # a variant: its original's entry
+    assert ppo["normalize"] and ppo["n_envs"] == 16 and ppo["n_timesteps"] == 1_000_000
+    schedule = transfer._decode(transfer.agent_config("ppo", "CartPole-v1")["kwargs"])["learning_rate"]
+    assert schedule(1.0) == pytest.approx(1e-3) and schedule(0.0) == 0.0
+    with pytest.raises(ConfigError):
+        transfer.agent_config("a2c", "CartPole-v1")
+
+
+def jobs(scale: float = 0.01) -> list[transfer.Job]:
+    return transfer.build_jobs(["CartPole-v1"], [10], [0, 1], ["dqn"], ["state_action", "normalised"],
+                               ["original", "variant"], scale, {}, 5)  # fmt: skip
+
+
+def test_jobs_cover_every_condition() -> None:
+    grid = jobs()
+    per_target = {"learned": 2 * 2, "true": 2, "copied": 2 * 2}  # modes x seeds, seeds, policies x seeds
+    for target in ("CartPole-v1", "sb3_batchirl/CartPoleLongPole-v1"):
+        for condition, count in per_target.items():
+            assert sum(j.target == target and j.condition == condition for j in grid) == count
+    assert all(j.n_demos == 0 for j in grid if j.condition == "true")
+    assert len({j.key for j in grid}) == len(grid)
+
+
+def test_a_row_in_the_csv_is_skipped(tmp_path) -> None:
+    grid, path = jobs(), tmp_path / "runs.csv"
+    done, failed = grid[0], grid[1]
+    for job, status in ((done, "ok"), (failed, "error")):
+        results.append_row(path, {"env": job.env_id, "target": job.target, "n_demos": job.n_demos, "seed": job.seed,
+                                   "agent": job.agent, "condition": job.condition, "reward_mode": job.reward_mode,
+                                   "config_hash": transfer.config_hash(job.config), "status": status,
+                                   "config": job.config})  # fmt: skip
+    rows = results.read_rows(path)
+    assert [j.key for j in results.pending_jobs(grid, rows)] == [j.key for j in grid[2:]]
+    assert failed in results.pending_jobs(grid, rows, retry_failed=True)
+    # Another budget is another config: nothing of it is done yet.
+    assert len(results.pending_jobs(jobs(scale=0.02), rows)) == len(grid)
+
+
+def test_quick_run_end_to_end_and_resume(tmp_path, capsys) -> None:
+    out = tmp_path / "quick"
+    argv = ["--quick", "--reward-modes", "state_action", "state_only+shaped", "--out", str(out)]
+    transfer.main(argv)
+    rows = results.read_rows(out / "runs.csv")
+    assert len(rows) == len(transfer.build_jobs(["CartPole-v1"], [10], [0], ["dqn", "ppo"],
+                                                ["state_action", "state_only+shaped"], ["original", "variant"],
+                                                0.01, {}, 5))  # fmt: skip
+    assert all(r["status"] == "ok" for r in rows), [r["error"] for r in rows if r["status"] != "ok"]
+    assert all(math.isfinite(float(r["score"])) for r in rows)
+    assert {r["target"] for r in rows} == {"CartPole-v1", "sb3_batchirl/CartPoleLongPole-v1"}
+    assert len(list((out / "models").glob("*.zip"))) == 1  # one BatchIRL, reused by every run
+    for name in ("table.md", "summary.json", "transfer.png"):
+        assert (out / name).is_file()
+    capsys.readouterr()
+    transfer.main(argv)  # resumes: nothing left to do
+    assert "0 to do" in capsys.readouterr().out
+    assert len(results.read_rows(out / "runs.csv")) == len(rows)
+
+
+def test_an_unreadable_cached_model_is_trained_again(tmp_path) -> None:
+    irl = {k: v for k, v in transfer.QUICK_OVERRIDES.items() if k != "scirl"}
+    path = transfer.irl_path(tmp_path, "CartPole-v1", 2, 0, irl)
+    path.parent.mkdir(parents=True)
+    path.write_bytes(b"not a model file")  # e.g. written before the networks' layout changed
+    assert transfer.train_irl(("CartPole-v1", 2, 0, irl, str(path))).startswith("cache unreadable")
+    assert transfer.train_irl(("CartPole-v1", 2, 0, irl, str(path))) == "cached"
