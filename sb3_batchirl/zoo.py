@@ -9,6 +9,7 @@ zoo, nothing here is ever ``eval``-ed: ``policy_kwargs`` must be a mapping, and 
 from __future__ import annotations
 
 import copy
+import sys
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -16,8 +17,18 @@ from typing import Any
 import torch as th
 import yaml
 
-#: Directory of the configs shipped with the repository (``zoo_configs/`` next to the package).
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "zoo_configs"
+
+def _config_dir() -> Path:
+    """``zoo_configs/`` next to the package in a checkout (editable install), else the copy a wheel installs
+    under ``<prefix>/share/sb3_batchirl/zoo_configs``."""
+    checkout = Path(__file__).resolve().parent.parent / "zoo_configs"
+    if checkout.is_dir():
+        return checkout
+    return Path(sys.prefix) / "share" / "sb3_batchirl" / "zoo_configs"
+
+
+#: Directory of the shipped zoo-style configs.
+CONFIG_DIR = _config_dir()
 
 #: Activation names a config may use, mapped to the classes they mean. A fixed list, never eval.
 ACTIVATIONS: dict[str, type[th.nn.Module]] = {
