@@ -307,3 +307,27 @@ def test_action_probabilities_from_sb3_models_and_policies() -> None:
     np.testing.assert_allclose(probs, want, rtol=1e-6)
     greedy_ppo, _ = ppo.predict(obs, deterministic=True)
     np.testing.assert_array_equal(action_probabilities(ppo.policy, obs, 2), np.eye(2)[greedy_ppo])
+
+
+def test_tree_backup_start_estimate_is_the_data_return_for_the_data_policy() -> None:
+    """Where pi follows the data to a terminal state, the start estimate is the discounted sum itself: exact
+    even for an untrained network, which the network-only readout is not."""
+    features = onehot_features(3, 2)
+    obs, acts, nxt = np.array([0, 1, 2, 2, 0]), np.array([0, 1, 0, 0, 0]), np.array([1, 2, 0, 0, 1])
+    ends = np.array([0, 0, 1, 0, 1], dtype=bool)
+    buffer = DemonstrationBuffer(spaces.Discrete(3), spaces.Discrete(2), obs, acts, nxt, ends, np.zeros(5, bool),
+                                 device="cpu")  # fmt: skip
+
+    def data_policy(o: np.ndarray) -> np.ndarray:
+        return (np.asarray(o).reshape(-1) == 1).astype(np.int64)  # action 1 in state 1, else 0: the data's choice
+
+    truth = expert_feature_expectations(buffer, features, GAMMA)
+    results = {}
+    for start in ("tree_backup", "network"):
+        dsfn = DSFN(buffer, features, gamma=GAMMA, max_steps=1, eval_interval=1, start_estimate=start, seed=0,
+                    device="cpu")  # fmt: skip
+        results[start] = dsfn.evaluate(data_policy).mu
+    np.testing.assert_allclose(results["tree_backup"], truth, rtol=1e-5, atol=1e-6)
+    assert max_relative_error(results["network"], truth) > 0.05  # one step of training is far from it
+    with pytest.raises(ValueError, match="start_estimate"):
+        DSFN(buffer, features, start_estimate="magic", device="cpu")

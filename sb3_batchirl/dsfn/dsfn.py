@@ -34,6 +34,7 @@ from sb3_batchirl.dsfn.policies import (
 
 __all__ = ["DSFN", "MODES", "DSFNResult"]
 
+START_ESTIMATES = ("tree_backup", "network")
 _MAX_CUTS = 3  # learning-rate cuts on a plateau: at most plateau_decay ** 3 of the base rate
 _ERROR_FLOOR = 1e-8  # relative squared validation error below which progress is not measurable in float32
 
@@ -84,7 +85,8 @@ class DSFN:
     data has one action per state, so ``mu(s', a')`` for the actions ``pi`` takes off the data's support is never
     fitted directly. ``mode="plain"`` is the paper's estimator. ``mode="robust"`` (default) follows the data's own
     continuation wherever ``pi`` agrees with it (tree-backup), learns only the continuation, clamps bootstraps and
-    estimates to the feasible box, clips gradients and cuts the step size on plateaus. On 10 CartPole trajectories it
+    estimates to the feasible box, clips gradients and cuts the step size on plateaus; at the data's start states it
+    reads ``mu`` off the tree-backup return (``start_estimate``). On 10 CartPole trajectories it
     reaches about 1% error on the expert in ~10k steps where plain needs 30k for 6%, and where plain diverges on a
     policy wholly off the support (norm 1000 against a bound of 68) it stays bounded
     (``python -m sb3_batchirl.benchmarks.dsfn_accuracy``). Options left None take the mode's value from ``MODES``.
@@ -110,7 +112,9 @@ class DSFN:
     :param residual: learn only the continuation ``C``, ``mu(s, a) = phi(s, a) + gamma * C(s, a)``
     :param support_weight: weight of a regulariser pulling ``mu(s, a')`` for the actions the data did not take
         toward ``phi(s, a') - phi(s, a_data) + stopgrad(mu(s, a_data))`` (one deviating step keeps the
-        continuation). It biases every state toward the expert's continuation, covered or not, so it is off by default
+        continuation). It biases every state toward the data's continuation, covered or not (on data covering
+        every action it is simply wrong), so DSFN leaves it off; BatchIRL, whose data are one expert's, turns it on
+        (see ``EXPERT_DATA_DSFN``)
     :param clip_targets: clamp bootstrapped values and the returned estimates to the feasible box of ``mu``
         (see ``mu_box``)
     :param max_grad_norm: gradient-norm clip; ``inf`` for none
@@ -119,6 +123,10 @@ class DSFN:
     :param refresh_interval: gradient steps between full passes computing the tree-backup returns along the data
         (the one-step bootstrap itself is always fresh from the target network)
     :param feature_bounds: ``(lo, hi)`` per-component bounds of ``phi``; default its range over the data
+    :param start_estimate: how ``mu^pi`` is read at the data's own start states: ``"tree_backup"`` uses, for each
+        start's data action, the tree-backup return along its trajectory (the data's continuation as far as ``pi``
+        follows it, then the target network's bootstrap) and the network for the other actions; ``"network"``
+        reads the network for every action. Start states given to :meth:`evaluate` always use the network
     :param num_threads: torch threads while training (these tiny networks run fastest on one); None keeps torch's
     :param device: torch device or ``"auto"``
     :param seed: seeds the network initialisation and the minibatch stream
@@ -150,6 +158,7 @@ class DSFN:
         plateau_decay: float | None = None,
         refresh_interval: int = 50,
         feature_bounds: tuple[np.ndarray, np.ndarray] | None = None,
+        start_estimate: str = "tree_backup",
         num_threads: int | None = 1,
         device: th.device | str = "auto",
         seed: int | None = None,
@@ -157,6 +166,9 @@ class DSFN:
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {sorted(MODES)}, got {mode!r}")
+        if start_estimate not in START_ESTIMATES:
+            raise ValueError(f"start_estimate must be one of {START_ESTIMATES}, got {start_estimate!r}")
+        self.start_estimate = start_estimate
         given = dict(learning_rate=learning_rate, tau=tau, trace=trace, residual=residual)
         given.update(support_weight=support_weight, clip_targets=clip_targets, max_grad_norm=max_grad_norm)
         given.update(plateau_decay=plateau_decay)
@@ -181,6 +193,7 @@ class DSFN:
         if validation_buffer is not None:
             self.val = transition_tensors(validation_buffer, self.feature_map, self.device)
         self.raw_start_obs = buffer.flat()["observations"][buffer.traj_starts]
+        self._start_rows = th.as_tensor(np.asarray(buffer.traj_starts), dtype=th.long, device=self.device)
         self.low, self.high = mu_box(
             self.feature_map, th.cat([self.train.obs, self.train.next_obs]), gamma, feature_bounds
         )
@@ -280,8 +293,8 @@ class DSFN:
                 tables if self.val is self.train else policy_tables(policy, self.val, self.feature_map, deterministic)
             )
             steps, converged, history = self._fit(tables, val_tables)
-            mu = self._start_value(policy, start_observations, deterministic)
-            clipped = self.rule.targets(self.target, self.train, tables)[1]
+            returns, clipped = self.rule.targets(self.target, self.train, tables)
+            mu = self._start_value(policy, start_observations, deterministic, returns)
         known = float(self.train.next_known.sum())
         return DSFNResult(
             mu=mu,
@@ -314,11 +327,19 @@ class DSFN:
         self.optimizer.load_state_dict(state["optimizer"])
         self._generator.set_state(state["generator"].cpu())
 
-    def _start_value(self, policy: Any, start_observations: Any, deterministic: bool) -> np.ndarray:
+    def _start_value(
+        self, policy: Any, start_observations: Any, deterministic: bool, returns: th.Tensor
+    ) -> np.ndarray:
         raw = self.raw_start_obs if start_observations is None else np.asarray(start_observations)
         probs = th.as_tensor(action_probabilities(policy, raw, self.n_actions, deterministic), dtype=th.float32)
+        mu_all = self._mu_all(self._flat(raw))
+        if start_observations is None and self.start_estimate == "tree_backup":
+            # mu(s0, a_data) from the tree-backup return along the data: for the data's own policy that is the
+            # Monte-Carlo sum itself, with no function-approximation error at the start.
+            actions = self.train.actions[self._start_rows]
+            mu_all[th.arange(len(actions), device=mu_all.device), actions] = returns[self._start_rows]
         # mu^pi = mean over the start states s0 of E_{a ~ pi(s0)} mu(s0, a)
-        expected = (probs.to(self.device).unsqueeze(2) * self._mu_all(self._flat(raw))).sum(dim=1)
+        expected = (probs.to(self.device).unsqueeze(2) * mu_all).sum(dim=1)
         return expected.mean(dim=0).double().cpu().numpy()
 
     def _flat(self, observations: Any) -> th.Tensor:

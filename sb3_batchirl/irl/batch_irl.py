@@ -82,7 +82,8 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
     :param features: ``"tril"`` (the paper) or ``"handmade"`` (the paper's baseline features for the env)
     :param solver_steps: gradient steps of the offline Double DQN per iteration (warm-started across iterations)
     :param tril_kwargs: keyword arguments of :class:`~sb3_batchirl.tril.TRIL`
-    :param estimator_kwargs: keyword arguments of :class:`~sb3_batchirl.dsfn.DSFN` (or ``LSTDMu``)
+    :param estimator_kwargs: keyword arguments of :class:`~sb3_batchirl.dsfn.DSFN` (or ``LSTDMu``); a robust DSFN
+        also gets ``support_weight=1.0`` unless given (expert-only data, see ``irl.estimators.EXPERT_DATA_DSFN``)
     :param solver_kwargs: keyword arguments of :class:`~sb3_batchirl.offline_dqn.OfflineDDQN`
     :param policy_kwargs: the solver policy's keyword arguments (``net_arch``, ``activation_fn``)
     :param tensorboard_log: tensorboard folder (None: none)

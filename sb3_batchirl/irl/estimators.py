@@ -98,6 +98,12 @@ def rebuild_feature_map(
     return fm
 
 
+#: DSFN options BatchIRL adds for expert-only data unless given: the one-deviation prior for unseen actions. On
+#: BatchIRL's iterates (3 tasks x 5 seeds, 10 trajectories) it cut the worst error against Monte Carlo from 42-50%
+#: to 15-27% and raised MountainCar's score (``python -m sb3_batchirl.benchmarks.quality``).
+EXPERT_DATA_DSFN: dict[str, Any] = {"support_weight": 1.0}
+
+
 def make_estimator(
     kind: str,
     train: DemonstrationBuffer,
@@ -114,6 +120,8 @@ def make_estimator(
 
         if isinstance(kwargs.get("activation_fn"), str):  # configs and saved models keep names, never classes
             kwargs = {**kwargs, "activation_fn": resolve_activation(kwargs["activation_fn"])}
+        if kwargs.get("mode", "robust") == "robust":  # the paper's plain estimator stays as published
+            kwargs = {**EXPERT_DATA_DSFN, **kwargs}
         return DSFN(train, feature_map, gamma=gamma, validation_buffer=val, seed=seed, device=device, **kwargs)
     if kind == "lstd_mu":
         from sb3_batchirl.baselines.lstd_mu import LSTDMu
