@@ -331,3 +331,13 @@ def test_tree_backup_start_estimate_is_the_data_return_for_the_data_policy() -> 
     assert max_relative_error(results["network"], truth) > 0.05  # one step of training is far from it
     with pytest.raises(ValueError, match="start_estimate"):
         DSFN(buffer, features, start_estimate="magic", device="cpu")
+
+
+@pytest.mark.parametrize(("given", "want"), [({}, 1.0), ({"support_weight": None}, 1.0),
+                                             ({"support_weight": 0.25}, 0.25), ({"mode": "plain"}, 0.0)])  # fmt: skip
+def test_batchirl_dsfn_adds_the_one_deviation_prior_unless_told(given: dict, want: float) -> None:
+    from sb3_batchirl.irl.estimators import make_estimator
+
+    buffer, features = tabular_buffer(5), onehot_features()
+    dsfn = make_estimator("dsfn", buffer, buffer, features, GAMMA, 0, th.device("cpu"), given)
+    assert dsfn.support_weight == want

@@ -54,11 +54,12 @@ default:
     mode: robust               # `robust` (tree-backup, residual, clamped targets) or `plain` (the paper's)
     trace: null
     residual: null
-    support_weight: null
+    support_weight: null       # null: 1.0 for robust (BatchIRL's data are one expert's), 0 for plain
     clip_targets: null
     max_grad_norm: null
     plateau_decay: null
-    refresh_interval: 50
+    start_estimate: tree_backup  # mu at the data's start states: `tree_backup` (data's return) or `network`
+    refresh_interval: null     # null: 50, or one tree-backup pass per 1000 transitions on more than 50k
     num_threads: 1
     verbose: 0
   solver_kwargs:               # OfflineDDQN, the MDP solver

@@ -91,7 +91,7 @@ def bare_ddqn_rate(buffer: DemonstrationBuffer, behaviour: str, steps: int, seed
     target = copy.deepcopy(q_net).requires_grad_(False)
     params = list(q_net.parameters()) + ([] if behaviour_net is None else list(behaviour_net.parameters()))
     online, offline = list(q_net.parameters()), list(target.parameters())
-    optimizer = th.optim.Adam(params, lr=3e-4, eps=1e-4)
+    optimizer = th.optim.Adam(params, lr=3e-4, eps=1e-4, fused=True)  # the fastest CPU Adam, as OfflineDDQN's
     t = buffer.to_tensors(th.device("cpu"))
     obs, next_obs, actions = t.observations, t.next_observations, t.actions
     rewards, nonterminal = th.as_tensor(buffer.rewards[:, 0]).float(), 1.0 - t.terminals

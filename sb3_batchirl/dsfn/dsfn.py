@@ -35,6 +35,8 @@ from sb3_batchirl.dsfn.policies import (
 __all__ = ["DSFN", "MODES", "DSFNResult"]
 
 START_ESTIMATES = ("tree_backup", "network")
+_MIN_REFRESH = 50  # gradient steps between tree-backup passes on data up to 50k transitions
+_ROWS_PER_REFRESH_STEP = 1000  # beyond that, one pass per this many transitions of data
 _MAX_CUTS = 3  # learning-rate cuts on a plateau: at most plateau_decay ** 3 of the base rate
 _ERROR_FLOOR = 1e-8  # relative squared validation error below which progress is not measurable in float32
 
@@ -120,7 +122,9 @@ class DSFN:
     :param max_grad_norm: gradient-norm clip; ``inf`` for none
     :param plateau_decay: learning-rate factor per validation check without progress (at most 3 in a row; reset
         on progress and at each call); 1 for none
-    :param refresh_interval: gradient steps between full passes computing the tree-backup returns along the data
+    :param refresh_interval: gradient steps between full passes computing the tree-backup returns along the data;
+        None: 50, or one per 1000 transitions on more than 50k (500 on 500k), so a pass's O(N) cost per step stays
+        bounded and time per iteration grows sublinearly
         (the one-step bootstrap itself is always fresh from the target network)
     :param feature_bounds: ``(lo, hi)`` per-component bounds of ``phi``; default its range over the data
     :param start_estimate: how ``mu^pi`` is read at the data's own start states: ``"tree_backup"`` uses, for each
@@ -156,7 +160,7 @@ class DSFN:
         clip_targets: bool | None = None,
         max_grad_norm: float | None = None,
         plateau_decay: float | None = None,
-        refresh_interval: int = 50,
+        refresh_interval: int | None = None,
         feature_bounds: tuple[np.ndarray, np.ndarray] | None = None,
         start_estimate: str = "tree_backup",
         num_threads: int | None = 1,
@@ -175,6 +179,8 @@ class DSFN:
         opts = MODES[mode] | {k: v for k, v in given.items() if v is not None}
         if not 0.0 <= gamma < 1.0 or not 0.0 < opts["tau"] <= 1.0 or not 0.0 <= opts["trace"] <= 1.0:
             raise ValueError(f"need 0 <= gamma < 1, 0 < tau <= 1, 0 <= trace <= 1; got {gamma}, {opts}")
+        if refresh_interval is None:  # a full pass costs O(N): keep its share per step bounded on big data
+            refresh_interval = max(_MIN_REFRESH, buffer.n_transitions // _ROWS_PER_REFRESH_STEP)
         if min(batch_size, eval_interval, patience, refresh_interval, max_steps) < 1:
             raise ValueError("batch_size, eval_interval, patience, refresh_interval and max_steps must be >= 1")
         self.mode, self.gamma, self.tau, self.trace = mode, float(gamma), float(opts["tau"]), float(opts["trace"])

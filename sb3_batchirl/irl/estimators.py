@@ -121,7 +121,8 @@ def make_estimator(
         if isinstance(kwargs.get("activation_fn"), str):  # configs and saved models keep names, never classes
             kwargs = {**kwargs, "activation_fn": resolve_activation(kwargs["activation_fn"])}
         if kwargs.get("mode", "robust") == "robust":  # the paper's plain estimator stays as published
-            kwargs = {**EXPERT_DATA_DSFN, **kwargs}
+            # None (a config's "null") means "the default", here BatchIRL's, not DSFN's
+            kwargs = {**kwargs, **{k: v for k, v in EXPERT_DATA_DSFN.items() if kwargs.get(k) is None}}
         return DSFN(train, feature_map, gamma=gamma, validation_buffer=val, seed=seed, device=device, **kwargs)
     if kind == "lstd_mu":
         from sb3_batchirl.baselines.lstd_mu import LSTDMu
