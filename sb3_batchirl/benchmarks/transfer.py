@@ -346,6 +346,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--quick", action="store_true", help="smoke run: one env, 10 demos, seed 0, tiny budgets")
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--retry-failed", action="store_true", help="redo runs recorded with an error")
+    parser.add_argument("--report-all", action="store_true", help="tabulate every run in OUT/runs.csv, not only these")
     parser.add_argument("--out", help="output folder (default results/transfer, results/transfer_quick)")
     return parser
 
@@ -392,7 +393,7 @@ def main(argv: list[str] | None = None) -> None:
     results.execute(functools.partial(run_job, out=str(out)), todo, args.workers, on_row)
     wanted = {job.key for job in jobs}
     latest = {results.row_key(r): r for r in results.read_rows(csv_path)}  # of repeated runs, the last
-    print(results.write_reports(out, [row for key, row in latest.items() if key in wanted], st))
+    print(results.write_reports(out, [row for key, row in latest.items() if args.report_all or key in wanted], st))
     print(f"wrote {csv_path}, {out / 'table.md'}, {out / 'summary.json'} and {out / 'transfer.png'}")
 
 
