@@ -69,7 +69,7 @@ default:
     target_update_interval: 1
     max_grad_norm: 10
     behaviour: bcq             # `bcq`, `cql` or `none`
-    bcq_threshold: 0.3
+    bcq_threshold: 0.6
     cql_alpha: 1.0
     cpu_threads: 1
     verbose: 0

@@ -102,7 +102,7 @@ def bare_ddqn_rate(buffer: DemonstrationBuffer, behaviour: str, steps: int, seed
             s, s2, a = obs[idx], next_obs[idx], actions[idx]
             q = q_net(s)
             with th.no_grad():
-                mask = None if behaviour_net is None else bcq_mask(behaviour_net(s2), 0.3)
+                mask = None if behaviour_net is None else bcq_mask(behaviour_net(s2), model.bcq_threshold)
                 best = masked_argmax(q_net(s2), mask)
                 y = rewards[idx] + 0.99 * nonterminal[idx] * target(s2).gather(1, best[:, None]).squeeze(1)
             loss = functional.smooth_l1_loss(q.gather(1, a[:, None]).squeeze(1), y)

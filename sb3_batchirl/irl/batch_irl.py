@@ -33,7 +33,7 @@ from sb3_batchirl.irl.feature_expectations import expert_feature_expectations
 from sb3_batchirl.irl.max_margin import MarginSolution, max_margin_weights, projection_step
 from sb3_batchirl.irl.records import IRLIteration, distance
 from sb3_batchirl.offline_dqn.offline_dqn import OfflineDDQN
-from sb3_batchirl.offline_dqn.policies import OfflineQPolicy
+from sb3_batchirl.offline_dqn.policies import DEFAULT_BCQ_THRESHOLD, OfflineQPolicy
 from sb3_batchirl.rewards import LearnedReward
 from sb3_batchirl.tril.tril import TRIL
 
@@ -163,7 +163,7 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
         behaviour = self.solver_kwargs.get("behaviour", "bcq")
-        threshold = self.solver_kwargs.get("bcq_threshold", 0.3) if behaviour == "bcq" else None
+        threshold = self.solver_kwargs.get("bcq_threshold", DEFAULT_BCQ_THRESHOLD) if behaviour == "bcq" else None
         kwargs = decode_policy_kwargs(self.policy_kwargs)  # names from a config ("tanh") as OfflineDDQN takes them
         try:
             policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **kwargs,

@@ -37,7 +37,13 @@ from sb3_batchirl.common.offline import (
     torch_cpu_threads,
 )
 from sb3_batchirl.data.buffer import DemonstrationBuffer
-from sb3_batchirl.offline_dqn.policies import OfflineQPolicy, bcq_mask, masked_argmax, raw_obs_to_flat
+from sb3_batchirl.offline_dqn.policies import (
+    DEFAULT_BCQ_THRESHOLD,
+    OfflineQPolicy,
+    bcq_mask,
+    masked_argmax,
+    raw_obs_to_flat,
+)
 
 SelfOfflineDDQN = TypeVar("SelfOfflineDDQN", bound="OfflineDDQN")
 RewardFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -64,7 +70,9 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
     :param max_grad_norm: gradient-norm clip (None: no clipping)
     :param behaviour: ``"bcq"`` (mask actions the data's behaviour policy does not take, in the target argmax
         and in ``predict``), ``"cql"`` (conservative penalty) or ``"none"`` (plain Double DQN)
-    :param bcq_threshold: BCQ keeps action a where ``pi_b(a|s) / max_a' pi_b(a'|s) >= bcq_threshold``
+    :param bcq_threshold: BCQ keeps action a where ``pi_b(a|s) / max_a' pi_b(a'|s) >= bcq_threshold``. 0.6 (not
+        discrete BCQ's usual 0.3) by measurement: inside BatchIRL on the bundled data (3 tasks x 5 seeds) it raised
+        the scores with 1 and 10 trajectories and lowered DSFN's errors on the iterates
     :param cql_alpha: weight of the CQL term ``logsumexp_a Q(s, a) - Q(s, a_data)``
     :param validation_buffer: held-out transitions; if given, ``learn`` stops early on their greedy
         action-match error
@@ -101,7 +109,7 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
         target_update_interval: int = 1,
         max_grad_norm: float | None = 10,
         behaviour: str = "bcq",
-        bcq_threshold: float = 0.3,
+        bcq_threshold: float = DEFAULT_BCQ_THRESHOLD,
         cql_alpha: float = 1.0,
         validation_buffer: DemonstrationBuffer | ReplayBuffer | str | os.PathLike[str] | None = None,
         validation_interval: int = 500,

@@ -25,6 +25,8 @@ from sb3_batchirl.common.preprocessing import Standardize, flat_obs_dim, flatten
 #: Defaults from the paper's appendix Table 2 (DQN column): 2 x 128 tanh, Adam eps 1e-4.
 DEFAULT_NET_ARCH = (128, 128)
 DEFAULT_OPTIMIZER_KWARGS = {"eps": 1e-4}
+#: OfflineDDQN's BCQ ratio threshold (see its docstring for the measurement).
+DEFAULT_BCQ_THRESHOLD = 0.6
 
 
 def bcq_mask(logits: th.Tensor, threshold: float) -> th.Tensor:
