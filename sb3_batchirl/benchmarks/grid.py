@@ -145,17 +145,18 @@ def grid_rows(jobs: Sequence[Job], rows: Sequence[dict[str, Any]]) -> list[dict[
     return list({row_key(r): r for r in rows if row_key(r) in wanted}.values())
 
 
-def append_row(path: str | Path, row: dict[str, Any]) -> None:
-    """Append one run's row, writing the header first into a new file.
+def append_row(path: str | Path, row: dict[str, Any], fields: Sequence[str] = FIELDS) -> None:
+    """Append one run's row, writing the header first into a new file (dict values stored as JSON).
 
     :param path: the CSV
-    :param row: the run's row (keys of :data:`FIELDS`)
+    :param row: the run's row (keys of ``fields``; others are left out of the file)
+    :param fields: the CSV's columns, :data:`FIELDS` for the grid
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     new = not path.is_file() or path.stat().st_size == 0
     with path.open("a", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=FIELDS, extrasaction="ignore")
+        writer = csv.DictWriter(fh, fieldnames=list(fields), extrasaction="ignore")
         if new:
             writer.writeheader()
         writer.writerow({k: json.dumps(v) if isinstance(v, dict) else v for k, v in row.items()})

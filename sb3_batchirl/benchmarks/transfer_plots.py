@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from sb3_batchirl.benchmarks import grid
+
 FIELDS = ("env", "target", "n_demos", "seed", "agent", "condition", "reward_mode", "config_hash", "status",
           "return_mean", "return_std", "episodes", "score", "expert_return", "random_return", "timesteps", "seconds",
           "irl_seconds", "reward_demo", "reward_random", "error", "config", "finished_at")  # fmt: skip
@@ -69,14 +71,7 @@ def execute(fn: Callable[[Any], Any], items: Sequence[Any], workers: int,
 
 def append_row(path: str | Path, row: dict[str, Any]) -> None:
     """Append one run's row to the CSV, writing the header first into a new file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    new = not path.is_file() or path.stat().st_size == 0
-    with path.open("a", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=FIELDS, extrasaction="ignore")
-        if new:
-            writer.writeheader()
-        writer.writerow({k: json.dumps(v) if isinstance(v, dict) else v for k, v in row.items()})
+    grid.append_row(path, row, FIELDS)
 
 
 def progress_line(row: dict[str, Any]) -> str:
