@@ -29,7 +29,9 @@ GAMMA = 0.9
 N_STATES = 5  # states 0..4; 0 and 4 are terminal
 END_REWARD = {0: 0.9, 4: 1.0}  # reward for entering an end state: left end near, right end richer
 STATES = np.array([1, 2, 3])  # the non-terminal states
-FAST = dict(gamma=GAMMA, learning_rate=3e-3, tau=0.1, seed=0, policy_kwargs=dict(net_arch=[32, 32]))
+FAST = dict(
+    gamma=GAMMA, learning_rate=3e-3, tau=0.1, seed=0, behaviour_steps=300, policy_kwargs=dict(net_arch=[32, 32])
+)
 
 
 def _step(s: int, a: int) -> int:
@@ -105,6 +107,41 @@ def test_bcq_mask_keeps_actions_in_support() -> None:
     assert model.action_probabilities(STATES).tolist() == [[1, 0]] * 3
     # The target only bootstraps through "left": Q(s, left) is the discounted value of that path.
     np.testing.assert_allclose(model.q_values(STATES)[:, 0], [0.9, 0.81, 0.729], atol=0.05)
+
+
+def test_bcq_behaviour_is_fitted_once_then_frozen(tmp_path: Path) -> None:
+    model = OfflineDDQN("MlpPolicy", _covering_buffer(), behaviour="bcq", **FAST)
+    assert not bool(model.policy.behaviour_fitted)
+    model.learn(20)
+    net = model.policy.behaviour_net
+    assert bool(model.policy.behaviour_fitted) and np.isfinite(model.behaviour_loss)
+    assert not any(p.requires_grad for p in net.parameters())
+    fitted = {k: v.clone() for k, v in net.state_dict().items()}
+    model.learn(20, reset_num_timesteps=False)  # Q-learning goes on; the behaviour model stays as fitted
+    loaded = _save_and_reload(model, tmp_path / "model")
+    loaded.set_buffer(_covering_buffer())
+    loaded.learn(20, reset_num_timesteps=False)  # a loaded model does not refit it either
+    for state in (net.state_dict(), loaded.policy.behaviour_net.state_dict()):
+        for key, value in fitted.items():
+            th.testing.assert_close(state[key], value, rtol=0, atol=0)
+    # Its optimizer holds the Q-network only: the frozen network has no state to drift.
+    assert len(model.policy.optimizer.param_groups[0]["params"]) == len(list(model.q_net.parameters()))
+
+
+def test_bcq_masks_match_the_behaviour_network() -> None:
+    model = OfflineDDQN("MlpPolicy", _covering_buffer(), behaviour="bcq", **FAST).learn(5)
+    packed, _ = model._data
+    d = model.policy.obs_dim
+    next_obs = packed[:, d : 2 * d]
+    with th.no_grad():
+        expected = model.policy.allowed_actions(next_obs)
+    assert th.equal(packed[:, 2 * d + 2 :] > 0.5, expected)
+
+
+@pytest.mark.parametrize("steps", [0, -1, 2.5, True])
+def test_behaviour_steps_must_be_a_positive_integer(steps: Any) -> None:
+    with pytest.raises(ValueError, match="behaviour_steps"):
+        OfflineDDQN("MlpPolicy", _covering_buffer(), behaviour_steps=steps)
 
 
 def test_cql_pushes_down_unseen_actions() -> None:

@@ -5,7 +5,8 @@ Throughput is measured in one process on the same data (bundled CartPole-v1 demo
 the same batch size, one torch thread each:
 
 - ``OfflineDDQN.train`` with ``behaviour="none"`` (plain Double DQN, the update SB3's DQN makes plus the
-  Double-DQN argmax and Polyak step), and with the default ``"bcq"`` (a behaviour head trained alongside);
+  Double-DQN argmax and Polyak step), and with the default ``"bcq"`` (the support mask of each next state, from
+  the behaviour network fitted once before Q-learning; that one-off fit is timed on its own);
 - SB3's own ``DQN.train`` on the same transitions (its replay buffer is our ``DemonstrationBuffer``, an SB3
   ``ReplayBuffer``), the reference a user would otherwise reach for;
 - a bare PyTorch loop of each same update, written inline on pre-sampled index tensors: the practical limit;
@@ -36,7 +37,9 @@ import torch as th
 from torch import nn
 from torch.nn import functional
 
+from sb3_batchirl.common.optim import clip_grad_norm
 from sb3_batchirl.data.buffer import DemonstrationBuffer
+from sb3_batchirl.data.bundled import load_demonstrations
 
 ENV_ID = "CartPole-v1"
 ODQN_NET, ODQN_BATCH = [128, 128], 64  # OfflineDDQN's defaults (paper Table 2)
@@ -83,14 +86,21 @@ def sb3_dqn_rate(buffer: DemonstrationBuffer, steps: int, seed: int = 0) -> floa
 
 
 def bare_ddqn_rate(buffer: DemonstrationBuffer, behaviour: str, steps: int, seed: int = 0) -> float:
-    """Updates per second of the same update as ``OfflineDDQN.train`` in a bare loop (same networks, optimizer)."""
-    from sb3_batchirl.offline_dqn.policies import bcq_mask, masked_argmax
+    """Updates per second of the same update as ``OfflineDDQN.train`` in a bare loop (same networks, optimizer).
+
+    For BCQ the loop reads the model's own next-state masks, made once per ``learn`` by its frozen behaviour
+    network, as ``OfflineDDQN`` does.
+    """
+    from sb3_batchirl.offline_dqn.policies import masked_argmax
 
     model = _offline_ddqn(buffer, behaviour, seed)
-    q_net, behaviour_net = copy.deepcopy(model.q_net), copy.deepcopy(model.policy.behaviour_net)
+    model.train(1, ODQN_BATCH)  # fits the scale (and the behaviour network) and packs the data
+    packed, _ = model._data
+    d = model.policy.obs_dim
+    masks = packed[:, 2 * d + 2 :] > 0.5 if behaviour == "bcq" else None
+    q_net = copy.deepcopy(model.q_net)
     target = copy.deepcopy(q_net).requires_grad_(False)
-    params = list(q_net.parameters()) + ([] if behaviour_net is None else list(behaviour_net.parameters()))
-    online, offline = list(q_net.parameters()), list(target.parameters())
+    params, offline = list(q_net.parameters()), list(target.parameters())
     optimizer = th.optim.Adam(params, lr=3e-4, eps=1e-4, fused=True)  # the fastest CPU Adam, as OfflineDDQN's
     t = buffer.to_tensors(th.device("cpu"))
     obs, next_obs, actions = t.observations, t.next_observations, t.actions
@@ -102,20 +112,25 @@ def bare_ddqn_rate(buffer: DemonstrationBuffer, behaviour: str, steps: int, seed
             s, s2, a = obs[idx], next_obs[idx], actions[idx]
             q = q_net(s)
             with th.no_grad():
-                mask = None if behaviour_net is None else bcq_mask(behaviour_net(s2), model.bcq_threshold)
-                best = masked_argmax(q_net(s2), mask)
+                best = masked_argmax(q_net(s2), None if masks is None else masks[idx])
                 y = rewards[idx] + 0.99 * nonterminal[idx] * target(s2).gather(1, best[:, None]).squeeze(1)
             loss = functional.smooth_l1_loss(q.gather(1, a[:, None]).squeeze(1), y)
-            if behaviour_net is not None:
-                loss = loss + functional.cross_entropy(behaviour_net(s), a)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            nn.utils.clip_grad_norm_(params, 10.0)
+            clip_grad_norm(params, 10.0)
             optimizer.step()
             with th.no_grad():
-                th._foreach_lerp_(offline, online, 0.01)
+                th._foreach_lerp_(offline, params, 0.01)
 
     return _rate(loop, steps)
+
+
+def behaviour_fit_seconds(buffer: DemonstrationBuffer, seed: int = 0) -> float:
+    """Seconds of OfflineDDQN's one-off BCQ behaviour fit (its default ``behaviour_steps``), for the record."""
+    model = _offline_ddqn(buffer, "bcq", seed)
+    began = time.perf_counter()
+    model._prepare_data()
+    return time.perf_counter() - began
 
 
 def _dsfn(buffer: DemonstrationBuffer, mode: str, steps: int, seed: int) -> Any:
@@ -159,7 +174,7 @@ def bare_dsfn_rate(buffer: DemonstrationBuffer, steps: int, seed: int = 0) -> fl
     def loop(n: int) -> None:
         for idx in th.randint(len(tr.obs), (n, DSFN_BATCH), generator=gen):
             with th.no_grad():  # mu(s, a) target: phi(s, a) + gamma * E_{a' ~ pi} mu_target(s', a')
-                value = (probs[idx].unsqueeze(2) * target(tr.next_obs[idx])).sum(dim=1)
+                value = th.bmm(probs[idx].unsqueeze(1), target(tr.next_obs[idx])).squeeze(1)
                 y = tr.phi[idx] + 0.99 * tr.nonterminal[idx] * value
             loss = functional.mse_loss(net(tr.obs[idx])[rows, tr.actions[idx]], y)
             optimizer.zero_grad(set_to_none=True)
@@ -173,8 +188,6 @@ def bare_dsfn_rate(buffer: DemonstrationBuffer, steps: int, seed: int = 0) -> fl
 
 def throughput(steps: int, seed: int = 0) -> dict[str, float]:
     """Every update rate, in updates per second, on 10 bundled CartPole-v1 trajectories."""
-    from sb3_batchirl.data.bundled import load_demonstrations
-
     buffer = load_demonstrations(ENV_ID).subsample(10, seed=seed)
     return {
         "sb3_dqn_train": sb3_dqn_rate(buffer, steps, seed),
@@ -204,7 +217,6 @@ def end_to_end(n_trajectories: int, data_dir: str, seed: int = 0, episodes: int 
 
     from sb3_batchirl.benchmarks.methods import BUNDLED_TRAJECTORIES, ensure_data, generated_path
     from sb3_batchirl.benchmarks.quality import normalised
-    from sb3_batchirl.data.bundled import load_demonstrations
     from sb3_batchirl.irl.batch_irl import BatchIRL
 
     th.set_num_threads(1)
@@ -249,6 +261,8 @@ def print_tables(result: dict[str, Any]) -> None:
         for name, rate in rates.items():
             bare = f"{rate / rates[bare_of[name]]:>14.2f}" if name in bare_of else ""
             print(f"{name:<22}{rate:>10.0f}{rate / sb3:>18.2f}{bare}")
+    if "bcq_behaviour_fit_seconds" in result:
+        print(f"(one-off BCQ behaviour fit before Q-learning: {result['bcq_behaviour_fit_seconds']:.2f} s)")
     runs = result.get("end_to_end", [])
     if runs:
         print(f"\n{'trajectories':>12}{'transitions':>12}{'seconds':>9}{'TRIL s':>8}{'iters':>6}{'s/iter':>8}"
@@ -283,6 +297,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     result: dict[str, Any] = {"environment": environment(), "argv": list(argv) if argv is not None else None}
     if not args.skip_throughput:
         result["throughput"] = throughput(args.steps, args.seed)
+        buffer = load_demonstrations(ENV_ID).subsample(10, seed=args.seed)
+        result["bcq_behaviour_fit_seconds"] = behaviour_fit_seconds(buffer, args.seed)
     result["end_to_end"] = [run_isolated(end_to_end, n, args.data_dir, args.seed) for n in args.sizes]
     print_tables(result)
     out = Path(args.out)

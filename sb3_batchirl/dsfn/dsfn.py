@@ -18,6 +18,7 @@ from stable_baselines3.common.utils import get_device
 from torch import nn
 
 from sb3_batchirl.common.offline import torch_cpu_threads
+from sb3_batchirl.common.optim import clip_grad_norm
 from sb3_batchirl.common.policies import action_probabilities
 from sb3_batchirl.common.preprocessing import obs_array_to_tensor
 from sb3_batchirl.data.buffer import DemonstrationBuffer
@@ -31,6 +32,7 @@ from sb3_batchirl.dsfn.policies import (
     support_loss,
     transition_tensors,
 )
+from sb3_batchirl.dsfn.steps import StepPlan, predict, set_returns, step_batch, step_plan
 
 __all__ = ["DSFN", "MODES", "DSFNResult"]
 
@@ -224,18 +226,17 @@ class DSFN:
             self.optimizer = th.optim.Adam(self._params, lr=lr, eps=eps)
 
     # ----- training ------------------------------------------------------------------------------
-    def _train_step(self, idx: th.Tensor, tables: PolicyTables, next_returns: th.Tensor | None) -> None:
-        split = self.train
-        target, _ = self.rule.targets(self.target, split, tables, idx, next_returns)
-        out = self.network(split.obs[idx])
-        loss = nn.functional.mse_loss(self.rule.predict(out, split, idx), target)  # Eqn. 2 loss L(theta, pi)
+    def _train_step(self, idx: th.Tensor, plan: StepPlan) -> None:
+        obs, actions, target = step_batch(plan, self.rule, self.target, idx)
+        out = self.network(obs)
+        loss = nn.functional.mse_loss(predict(plan, out, actions), target)  # Eqn. 2 loss L(theta, pi)
         if self.support_weight > 0 and self.n_actions > 1:
-            phi_all = None if self.residual else self.feature_map.all_actions(split.obs[idx]).float()
-            loss = loss + self.support_weight * support_loss(out, split.actions[idx], phi_all)
+            phi_all = None if self.residual else self.feature_map.all_actions(obs).float()
+            loss = loss + self.support_weight * support_loss(out, actions, phi_all)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.max_grad_norm is not None and np.isfinite(self.max_grad_norm):
-            nn.utils.clip_grad_norm_(self._params, self.max_grad_norm)
+            clip_grad_norm(self._params, self.max_grad_norm)
         self.optimizer.step()
         with th.no_grad():  # Polyak: target <- target + tau * (online - target)
             th._foreach_lerp_(self._target_params, self._params, self.tau)
@@ -244,14 +245,15 @@ class DSFN:
     def _val_error(self, tables: PolicyTables) -> float:
         """Validation error of the online network against its own targets, relative to their size."""
         targets, _ = self.rule.targets(self.network, self.val, tables)
-        rows = th.arange(len(self.val.obs), device=self.device).split(8192)  # bounded memory on big splits
+        rows = [slice(start, start + 8192) for start in range(0, len(self.val.obs), 8192)]  # bounded memory
         pred = th.cat([self.rule.predict(self.network(self.val.obs[r]), self.val, r) for r in rows])
         return float(((pred - targets) ** 2).sum() / (targets**2).sum().clamp_min(1e-12))
 
     def _fit(self, tables: PolicyTables, val_tables: PolicyTables) -> tuple[int, bool, list[tuple[int, float]]]:
         """Train until the stopping rule fires or the budget ends: (steps, converged, history)."""
-        best, bad, steps, next_returns = np.inf, 0, 0, None
+        best, bad, steps = np.inf, 0, 0
         history: list[tuple[int, float]] = []
+        plan = step_plan(self.rule, self.train, tables)
         self._set_lr(self._arch[2])
         while steps < self.max_steps and bad < self.patience:
             chunk = min(self.eval_interval, self.max_steps - steps)
@@ -261,7 +263,8 @@ class DSFN:
                 if self.trace > 0 and steps % self.refresh_interval == 0:  # tree-backup returns from the target
                     returns = self.rule.targets(self.target, self.train, tables)[0]
                     next_returns = th.cat([returns[1:], th.zeros_like(returns[:1])])  # G of each row's successor
-                self._train_step(idx, tables, next_returns)
+                    set_returns(plan, self.rule, self.train, tables, next_returns)
+                self._train_step(idx, plan)
                 steps += 1
             history.append((steps, self._val_error(val_tables)))
             if self.verbose:

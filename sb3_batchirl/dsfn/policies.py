@@ -153,13 +153,17 @@ def reverse_linear_scan(b: th.Tensor, c: th.Tensor, max_run: int | None = None) 
     :return: (N, d) solution ``G``
     """
     total, coef = b.clone(), c.clone()
+    spare_total, spare_coef = th.empty_like(total), th.empty_like(coef)
     span = len(total) if max_run is None else min(int(max_run), len(total))
     shift = 1
     while shift < span:
-        # After this step each entry has absorbed the next 2 * shift terms of the recursion.
-        total[:-shift] = total[:-shift] + coef[:-shift] * total[shift:]
-        coef[:-shift] = coef[:-shift] * coef[shift:]
-        coef[-shift:] = 0.0
+        # After this step each entry has absorbed the next 2 * shift terms of the recursion. Written into spare
+        # buffers, swapped each step: one pass per step, no temporaries or copy-back.
+        th.addcmul(total[:-shift], coef[:-shift], total[shift:], out=spare_total[:-shift])
+        spare_total[-shift:] = total[-shift:]
+        th.mul(coef[:-shift], coef[shift:], out=spare_coef[:-shift])
+        spare_coef[-shift:] = 0.0
+        total, spare_total, coef, spare_coef = spare_total, total, spare_coef, coef
         shift *= 2
     return total
 
@@ -289,49 +293,41 @@ class TargetRule:
     low: th.Tensor
     high: th.Tensor
 
-    def _clamp(self, out: th.Tensor) -> th.Tensor:
+    def clamp(self, out: th.Tensor) -> th.Tensor:
+        """Outputs projected onto the feasible box when clipping is on (else unchanged)."""
         return out.clamp(self.low, self.high) if self.clip else out
 
     def next_values(
-        self, net: nn.Module, split: TransitionTensors, tables: PolicyTables, idx: th.Tensor, count: bool = False
+        self,
+        net: nn.Module,
+        split: TransitionTensors,
+        tables: PolicyTables,
+        idx: th.Tensor | slice,
+        count: bool = False,
     ) -> tuple[th.Tensor, th.Tensor, int]:
-        """``V(s') = E_pi mu(s', .)`` and ``Q(s', a_next)`` for rows ``idx``, both (B, d) in mu units; and, if
-        ``count``, how many output entries the box clamped."""
+        """``V(s') = E_pi mu(s', .)`` and ``Q(s', a_next)`` for rows ``idx`` (indices, or a slice for a full pass
+        without gather copies), both (B, d) in mu units; and, if ``count``, how many output entries the box clamped."""
         raw = net(split.next_obs[idx])
-        out = self._clamp(raw)
+        out = self.clamp(raw)
         n_clamped = int((out != raw).sum()) if count else 0
-        taken = out[th.arange(len(idx), device=out.device), split.next_actions[idx]]
-        value = (tables.probs[idx].unsqueeze(2) * out).sum(dim=1)
+        taken = out[th.arange(len(out), device=out.device), split.next_actions[idx]]
+        # (B, 1, A) @ (B, A, d): the expectation over a' as one batched product (a broadcast multiply and sum
+        # over a (B, A, d) temporary is ~5x slower on CPU)
+        value = th.bmm(tables.probs[idx].unsqueeze(1), out).squeeze(1)
         if self.residual:  # mu(s', a') = phi(s', a') + gamma * C(s', a')
             value = tables.exp_phi[idx] + self.gamma * value
             taken = split.phi_next[idx] + self.gamma * taken
         return value, taken, n_clamped
 
     @th.no_grad()
-    def targets(
-        self,
-        net: nn.Module,
-        split: TransitionTensors,
-        tables: PolicyTables,
-        idx: th.Tensor | None = None,
-        next_returns: th.Tensor | None = None,
-    ) -> tuple[th.Tensor, float]:
-        """Targets for rows ``idx`` with a fresh bootstrap, or for the whole split in order; and the clamped share.
+    def targets(self, net: nn.Module, split: TransitionTensors, tables: PolicyTables) -> tuple[th.Tensor, float]:
+        """Tree-backup targets of the whole split in order with bootstraps from ``net``, and the clamped share.
 
-        Rows get ``phi + gamma * nt * V(s')`` (Eqn. 2) plus, given ``next_returns`` (the tree-backup return of
-        each row's successor, from the last full pass), ``gamma * nt * trace * pi(a_next | s') * (G' - Q(s', a_next))``.
+        (Minibatch targets are the same formula with the last pass's returns for the continuation, folded into
+        rows by :mod:`sb3_batchirl.dsfn.steps`.)
         """
-        if idx is not None:
-            value, taken, _ = self.next_values(net, split, tables, idx)
-            nonterminal = split.nonterminal[idx]
-            target = split.phi[idx] + self.gamma * nonterminal * value  # Eqn. 2 TD target
-            if next_returns is not None:  # follow the data's own continuation where pi agrees with it
-                target = target + self.gamma * nonterminal * self.trace * tables.next_prob[idx] * (
-                    next_returns[idx] - taken
-                )
-            return target, 0.0
-        rows = th.arange(len(split.obs), device=split.obs.device)
-        parts = [self.next_values(net, split, tables, chunk, count=True) for chunk in rows.split(8192)]
+        chunks = [slice(start, start + 8192) for start in range(0, len(split.obs), 8192)]
+        parts = [self.next_values(net, split, tables, chunk, count=True) for chunk in chunks]
         value, taken = th.cat([p[0] for p in parts]), th.cat([p[1] for p in parts])
         clamped = sum(p[2] for p in parts) / max(value.numel() * split.n_actions, 1)
         returns = tree_backup_targets(
@@ -339,12 +335,12 @@ class TargetRule:
         )  # trace 0 is Eqn. 2 exactly
         return returns, clamped
 
-    def predict(self, out: th.Tensor, split: TransitionTensors, idx: th.Tensor) -> th.Tensor:
+    def predict(self, out: th.Tensor, split: TransitionTensors, idx: th.Tensor | slice) -> th.Tensor:
         """``mu(s, a_data)`` in mu units from the network's (B, A, d) output on ``split.obs[idx]`` (with gradient)."""
         pred = out[th.arange(len(out), device=out.device), split.actions[idx]]
         return split.phi[idx] + self.gamma * pred if self.residual else pred
 
     def mu_all(self, out: th.Tensor, phi_all: th.Tensor) -> th.Tensor:
         """(B, A, d) estimates from the network's output; projecting onto the box only moves them toward the truth."""
-        out = self._clamp(out)
+        out = self.clamp(out)
         return phi_all + self.gamma * out if self.residual else out

@@ -36,11 +36,11 @@ from sb3_batchirl.common.offline import (
     relabel_rewards,
     torch_cpu_threads,
 )
+from sb3_batchirl.common.optim import clip_grad_norm
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.offline_dqn.policies import (
     DEFAULT_BCQ_THRESHOLD,
     OfflineQPolicy,
-    bcq_mask,
     masked_argmax,
     raw_obs_to_flat,
 )
@@ -73,6 +73,10 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
     :param bcq_threshold: BCQ keeps action a where ``pi_b(a|s) / max_a' pi_b(a'|s) >= bcq_threshold``. 0.6 (not
         discrete BCQ's usual 0.3) by measurement: inside BatchIRL on the bundled data (3 tasks x 5 seeds) it raised
         the scores with 1 and 10 trajectories and lowered DSFN's errors on the iterates
+    :param behaviour_steps: gradient steps (minibatches of ``batch_size``) of the behaviour-cloning fit that BCQ's
+        mask comes from, made once, at the first training, before any Q update; the network is then frozen and the
+        mask of every transition's next state computed once per ``learn``. Fitting it first rather than jointly
+        with Q (as discrete BCQ does) makes a BCQ update cost what a plain Double-DQN update costs
     :param cql_alpha: weight of the CQL term ``logsumexp_a Q(s, a) - Q(s, a_data)``
     :param validation_buffer: held-out transitions; if given, ``learn`` stops early on their greedy
         action-match error
@@ -110,6 +114,7 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
         max_grad_norm: float | None = 10,
         behaviour: str = "bcq",
         bcq_threshold: float = DEFAULT_BCQ_THRESHOLD,
+        behaviour_steps: int = 3000,
         cql_alpha: float = 1.0,
         validation_buffer: DemonstrationBuffer | ReplayBuffer | str | os.PathLike[str] | None = None,
         validation_interval: int = 500,
@@ -127,6 +132,8 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
             raise ValueError(f"behaviour must be one of {BEHAVIOURS}, got {behaviour!r}")
         if not 0.0 <= bcq_threshold <= 1.0:
             raise ValueError(f"bcq_threshold must be in [0, 1], got {bcq_threshold}")
+        if isinstance(behaviour_steps, bool) or not isinstance(behaviour_steps, int) or behaviour_steps < 1:
+            raise ValueError(f"behaviour_steps must be a positive integer, got {behaviour_steps!r}")
         if isinstance(env, str):
             env = maybe_make_env(env, verbose)
         if env is not None:  # checked before SB3 sees the env: it would only assert
@@ -138,7 +145,8 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
             verbose=verbose, seed=seed, device=device, _init_setup_model=False,
         )  # fmt: skip
         self.reward_fn, self.behaviour = reward_fn, behaviour
-        self.bcq_threshold, self.cql_alpha = bcq_threshold, cql_alpha
+        self.bcq_threshold, self.cql_alpha, self.behaviour_steps = bcq_threshold, cql_alpha, behaviour_steps
+        self.behaviour_loss = float("nan")  # final cross-entropy of the BCQ behaviour fit
         self.validation_interval, self.patience, self.min_delta = validation_interval, patience, min_delta
         self._stopper = PatienceStopper(patience, min_delta)
         self.cpu_threads = cpu_threads
@@ -164,15 +172,31 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
         self._val_data: tuple[th.Tensor, th.Tensor] | None = None
 
     def _prepare_data(self) -> tuple[th.Tensor, th.Tensor]:
-        """Put the buffer on the device once, as rows ``[s, s', r, terminal]``, and relabel the rewards."""
+        """Put the buffer on the device once, as rows ``[s, s', r, terminal, BCQ mask of s']``, and relabel the
+        rewards (the mask columns only with ``behaviour="bcq"``; the behaviour fit happens here, the first time)."""
         if self.buffer is None:
             raise ValueError("OfflineDDQN has no data: pass buffer=... (or call set_buffer) before learn()")
         t = self.buffer.to_tensors(self.device)
         self.policy.fit_observation_scale(t.observations)
-        rewards = relabel_rewards(self.buffer, self.reward_fn, self.device)
-        packed = th.cat([t.observations, t.next_observations, rewards[:, None], t.terminals[:, None]], dim=1)
-        self._data = (packed.contiguous(), t.actions)
+        columns = [t.observations, t.next_observations]
+        columns += [relabel_rewards(self.buffer, self.reward_fn, self.device)[:, None], t.terminals[:, None]]
+        if self.policy.behaviour_net is not None:
+            columns.append(self._next_state_mask(t.observations, t.actions, t.next_observations).float())
+        self._data = (th.cat(columns, dim=1).contiguous(), t.actions)
         return self._data
+
+    def _next_state_mask(self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+        """(N, A) BCQ mask of every next state, from the behaviour network (fitted first if it is not yet)."""
+        with torch_cpu_threads(self.cpu_threads, self.device):
+            if not bool(self.policy.behaviour_fitted):
+                lr = float(self.lr_schedule(1.0))
+                self.behaviour_loss = self.policy.fit_behaviour(
+                    obs, actions, self.behaviour_steps, self.batch_size, lr, self._generator
+                )
+            with th.no_grad():
+                self.policy.set_training_mode(False)
+                masks = [self.policy.allowed_actions(chunk) for chunk in next_obs.split(65536)]
+        return th.cat([m for m in masks if m is not None])
 
     # ----- model --------------------------------------------------------------------------------
     def _setup_model(self) -> None:
@@ -197,23 +221,19 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
             self._generator.manual_seed(int(self.seed))
 
     def _loss(self, batch: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """Loss of one minibatch and its detached stats ``[loss, td_loss, cql or bc loss, mean Q(s, a)]``."""
+        """Loss of one minibatch and its detached stats ``[loss, td_loss, cql loss (0 without CQL), mean Q(s, a)]``."""
         d = self.policy.obs_dim
         obs, next_obs = batch[:, :d], batch[:, d : 2 * d]
         rewards, terminals = batch[:, 2 * d], batch[:, 2 * d + 1]
         q = self.q_net(obs)
-        next_mask, extra = None, th.zeros((), device=batch.device)
+        extra = th.zeros((), device=batch.device)
+        next_mask = batch[:, 2 * d + 2 :] > 0.5 if self.policy.behaviour_net is not None else None
         with th.no_grad():  # s' only feeds the target: no graph, and backward stays half the size
-            if self.policy.behaviour_net is not None:
-                next_mask = bcq_mask(self.policy.behaviour_net(next_obs), self.bcq_threshold)
             best_next = masked_argmax(self.q_net(next_obs), next_mask)
             q_next = self.q_net_target(next_obs).gather(1, best_next[:, None]).squeeze(1)
             # 1-step Double-DQN target: y = r + gamma * (1 - terminal) * Q_target(s', argmax_a' Q_online(s', a')),
             # the argmax over BCQ-allowed actions only; time-limit ends have terminal = 0 and bootstrap.
             target = rewards + self.gamma * (1.0 - terminals) * q_next
-        if self.policy.behaviour_net is not None:
-            # pi_b(a|s): behaviour cloning of the data's actions, trained jointly with Q
-            extra = functional.cross_entropy(self.policy.behaviour_net(obs), actions)
         q_data = q.gather(1, actions[:, None]).squeeze(1)
         td_loss = functional.smooth_l1_loss(q_data, target)  # Huber, as SB3's DQN
         if self.behaviour == "cql":
@@ -221,7 +241,7 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
             extra = (th.logsumexp(q, dim=1) - q_data).mean()
             loss = td_loss + self.cql_alpha * extra
         else:
-            loss = td_loss + extra
+            loss = td_loss
         return loss, th.stack([loss, td_loss, extra, q_data.mean()]).detach()
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
@@ -249,7 +269,7 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
                 self.policy.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 if self.max_grad_norm is not None:
-                    th.nn.utils.clip_grad_norm_(self._trainable, self.max_grad_norm)
+                    clip_grad_norm(self._trainable, self.max_grad_norm)
                 self.policy.optimizer.step()
                 self._n_updates += 1
                 self.num_timesteps += 1
@@ -273,8 +293,10 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("train/loss", loss)
         self.logger.record("train/td_loss", td)
-        if self.behaviour != "none":
-            self.logger.record(f"train/{self.behaviour}_loss", extra)
+        if self.behaviour == "cql":
+            self.logger.record("train/cql_loss", extra)
+        elif self.behaviour == "bcq":  # the behaviour fit's, made once before Q-learning
+            self.logger.record("train/bcq_loss", self.behaviour_loss)
         self.logger.record("train/q_mean", q_mean)
 
     # ----- learning -----------------------------------------------------------------------------
@@ -403,8 +425,8 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
             lr = float(self.lr_schedule(self._current_progress_remaining))
             warnings.warn(f"learning_rate schedule saved as its current value {lr}", stacklevel=3)
         names = ("batch_size", "gamma", "tau", "target_update_interval", "max_grad_norm", "behaviour",
-                 "bcq_threshold", "cql_alpha", "validation_interval", "patience", "min_delta", "cpu_threads",
-                 "tensorboard_log",
+                 "bcq_threshold", "behaviour_steps", "cql_alpha", "validation_interval", "patience", "min_delta",
+                 "cpu_threads", "tensorboard_log",
                  "verbose", "seed")  # fmt: skip
         return {"learning_rate": float(lr), **{name: getattr(self, name) for name in names}}
 

@@ -1,6 +1,10 @@
 """Policy of :class:`~sb3_batchirl.offline_dqn.OfflineDDQN`: an online and a target Q-network, plus an
 optional behaviour-cloning network whose probability ratios form the discrete-BCQ action mask.
 
+The behaviour network is fitted once, before Q-learning, and then frozen: it models the fixed data's
+behaviour policy, which no reward changes, so fitting it jointly with Q (as discrete BCQ does) would only
+repeat that work at every Q update and move the mask under Q's feet.
+
 The networks take *flattened, preprocessed* observations (``DemoTensors`` rows, see
 :mod:`sb3_batchirl.common.preprocessing`): the training loop feeds device-resident tensors straight in,
 without SB3's per-call feature extraction. :meth:`OfflineQPolicy._predict` does that preprocessing for
@@ -99,6 +103,7 @@ class OfflineQPolicy(BasePolicy):
     """
 
     action_space: spaces.Discrete
+    behaviour_fitted: th.Tensor  # bool buffer: set once fit_behaviour() has run
 
     def __init__(
         self,
@@ -159,18 +164,47 @@ class OfflineQPolicy(BasePolicy):
         self.q_net_target.load_state_dict(self.q_net.state_dict())
         self.q_net_target.requires_grad_(False)
         self.q_net_target.train(False)
-        # The behaviour network trains jointly with Q (one optimizer); its loss never touches Q's weights.
+        # The behaviour network is fitted by fit_behaviour() with its own optimizer, then frozen.
         self.behaviour_net = self._make_mlp() if self.bcq_threshold is not None else None
+        self.register_buffer("behaviour_fitted", th.zeros((), dtype=th.bool))
         self.optimizer = self.optimizer_class(  # type: ignore[call-arg]
             self.trainable_parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
         )
 
     def trainable_parameters(self) -> list[nn.Parameter]:
-        """Parameters the optimizer updates: the online Q-network and, for BCQ, the behaviour network."""
-        params = list(self.q_net.parameters())
-        if self.behaviour_net is not None:
-            params += list(self.behaviour_net.parameters())
-        return params
+        """Parameters the optimizer updates: the online Q-network's (the behaviour network has its own fit)."""
+        return list(self.q_net.parameters())
+
+    def fit_behaviour(
+        self, flat_obs: th.Tensor, actions: th.Tensor, steps: int, batch_size: int, lr: float, generator: th.Generator
+    ) -> float:
+        """Fit ``pi_b(a|s)`` to the data's actions by cross-entropy, then mark it fitted (saved with the weights).
+
+        :param flat_obs: (N, obs_dim) training observations
+        :param actions: (N,) the data's actions
+        :param steps: gradient steps on minibatches of ``batch_size`` drawn with ``generator``
+        :param lr: learning rate of a fresh optimizer of the policy's class and keyword arguments
+        :return: the mean cross-entropy over the last tenth of the steps
+        """
+        assert self.behaviour_net is not None, "fit_behaviour needs a behaviour network (bcq_threshold set)"
+        net = self.behaviour_net.requires_grad_(True)
+        net.train(True)
+        optimizer = self.optimizer_class(net.parameters(), lr=lr, **self.optimizer_kwargs)  # type: ignore[call-arg]
+        idx = th.randint(len(actions), (steps, batch_size), generator=generator, device=actions.device)
+        losses = th.empty(steps, device=actions.device)
+        for i, rows in enumerate(idx):
+            loss = nn.functional.cross_entropy(net(flat_obs[rows]), actions[rows])
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            losses[i] = loss.detach()
+        net.train(self.training)
+        net.requires_grad_(False)  # frozen: Q-learning's backward never reaches it
+        self.behaviour_fitted.fill_(True)
+        tail = losses[-max(1, steps // 10) :]
+        if not bool(th.isfinite(tail).all()):
+            raise FloatingPointError("OfflineDDQN: NaN/inf loss while fitting the BCQ behaviour network")
+        return float(tail.mean())
 
     # ----- maths on flat observations ---------------------------------------------------------
     def allowed_actions(self, flat_obs: th.Tensor) -> th.Tensor | None:
