@@ -34,8 +34,9 @@ def test_folded_targets_equal_the_formula(residual: bool, with_returns: bool) ->
     plan = step_plan(rule, split, tables)
     next_returns = None
     if with_returns:
-        next_returns = th.randn_like(split.phi)
-        set_returns(plan, rule, split, tables, next_returns)
+        returns = th.randn_like(split.phi)
+        set_returns(plan, rule, split, tables, returns)
+        next_returns = th.cat([returns[1:], th.zeros_like(returns[:1])])  # G of each row's successor
     idx = th.randint(len(split.obs), (64,), generator=th.Generator().manual_seed(1))
     obs, actions, target = step_batch(plan, rule, dsfn.target, idx)
     assert th.equal(obs, split.obs[idx]) and th.equal(actions, split.actions[idx])

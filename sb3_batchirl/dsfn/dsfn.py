@@ -262,8 +262,8 @@ class DSFN:
             for idx in batches:
                 if self.trace > 0 and steps % self.refresh_interval == 0:  # tree-backup returns from the target
                     returns = self.rule.targets(self.target, self.train, tables)[0]
-                    next_returns = th.cat([returns[1:], th.zeros_like(returns[:1])])  # G of each row's successor
-                    set_returns(plan, self.rule, self.train, tables, next_returns)
+                    set_returns(plan, self.rule, self.train, tables, returns)
+                    del returns  # the plan holds what it needs; the next pass should not find this one alive
                 self._train_step(idx, plan)
                 steps += 1
             history.append((steps, self._val_error(val_tables)))

@@ -138,7 +138,7 @@ def mu_box(
     return th.minimum(low, low * horizon), th.maximum(high, high * horizon)
 
 
-def reverse_linear_scan(b: th.Tensor, c: th.Tensor, max_run: int | None = None) -> th.Tensor:
+def reverse_linear_scan(b: th.Tensor, c: th.Tensor, max_run: int | None = None, consume: bool = False) -> th.Tensor:
     """Solve ``G_t = b_t + c_t * G_{t+1}`` (with ``G_N = 0``) for all t at once.
 
     Pairs ``(b, c)`` compose associatively, ``(b1, c1) o (b2, c2) = (b1 + c1 b2, c1 c2)``, so a doubling
@@ -150,9 +150,10 @@ def reverse_linear_scan(b: th.Tensor, c: th.Tensor, max_run: int | None = None) 
     :param c: (N, 1) coefficients
     :param max_run: an upper bound on the length of any run ending in a zero ``c`` (the longest trajectory);
         default N
+    :param consume: reuse ``b``'s storage (its values are lost), saving one (N, d) copy on big data
     :return: (N, d) solution ``G``
     """
-    total, coef = b.clone(), c.clone()
+    total, coef = (b if consume else b.clone()), c.clone()
     spare_total, spare_coef = th.empty_like(total), th.empty_like(coef)
     span = len(total) if max_run is None else min(int(max_run), len(total))
     shift = 1
@@ -177,6 +178,7 @@ def tree_backup_targets(
     gamma: float,
     trace: float,
     max_len: int | None = None,
+    consume: bool = False,
 ) -> th.Tensor:
     """Tree-backup(lambda) targets of ``mu^pi`` along the data (Precup et al., 2000), no importance ratios.
 
@@ -193,10 +195,13 @@ def tree_backup_targets(
     :param gamma: discount factor
     :param trace: lambda in [0, 1]
     :param max_len: length of the longest trajectory (bounds the scan)
+    :param consume: build the result in ``next_value``'s storage (its values are lost): on big data each (N, d)
+        temporary is hundreds of MB
     """
     weight = gamma * nonterminal * trace * next_prob
-    offsets = phi + gamma * nonterminal * next_value - weight * next_taken
-    return reverse_linear_scan(offsets, weight, max_len)
+    offsets = next_value if consume else next_value.clone()
+    offsets.mul_(gamma * nonterminal).add_(phi).addcmul_(weight, next_taken, value=-1.0)
+    return reverse_linear_scan(offsets, weight, max_len, consume=True)
 
 
 @dataclass
@@ -326,14 +331,16 @@ class TargetRule:
         (Minibatch targets are the same formula with the last pass's returns for the continuation, folded into
         rows by :mod:`sb3_batchirl.dsfn.steps`.)
         """
-        chunks = [slice(start, start + 8192) for start in range(0, len(split.obs), 8192)]
-        parts = [self.next_values(net, split, tables, chunk, count=True) for chunk in chunks]
-        value, taken = th.cat([p[0] for p in parts]), th.cat([p[1] for p in parts])
-        clamped = sum(p[2] for p in parts) / max(value.numel() * split.n_actions, 1)
+        value, taken, n_total = th.empty_like(split.phi), th.empty_like(split.phi), 0
+        for start in range(0, len(split.obs), 8192):  # bounded memory: one chunk of (B, A, d) outputs at a time
+            rows = slice(start, start + 8192)
+            value[rows], taken[rows], n_clamped = self.next_values(net, split, tables, rows, count=True)
+            n_total += n_clamped
         returns = tree_backup_targets(
-            split.phi, split.nonterminal, value, taken, tables.next_prob, self.gamma, self.trace, split.max_len
-        )  # trace 0 is Eqn. 2 exactly
-        return returns, clamped
+            split.phi, split.nonterminal, value, taken, tables.next_prob, self.gamma, self.trace, split.max_len,
+            consume=True,
+        )  # trace 0 is Eqn. 2 exactly  # fmt: skip
+        return returns, n_total / max(returns.numel() * split.n_actions, 1)
 
     def predict(self, out: th.Tensor, split: TransitionTensors, idx: th.Tensor | slice) -> th.Tensor:
         """``mu(s, a_data)`` in mu units from the network's (B, A, d) output on ``split.obs[idx]`` (with gradient)."""

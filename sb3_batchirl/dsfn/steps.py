@@ -53,24 +53,29 @@ def step_plan(rule: TargetRule, split: TransitionTensors, tables: PolicyTables) 
 
 @th.no_grad()
 def set_returns(
-    plan: StepPlan, rule: TargetRule, split: TransitionTensors, tables: PolicyTables, next_returns: th.Tensor | None
+    plan: StepPlan, rule: TargetRule, split: TransitionTensors, tables: PolicyTables, returns: th.Tensor | None
 ) -> None:
-    """Refold the constants in place for fresh tree-backup returns ``G'`` of each row's successor (None: one-step)."""
+    """Refold the constants in place for fresh tree-backup returns ``G`` of every row, in the split's order (the
+    continuation of row ``t`` is ``G_{t+1}``, used where the data go on from ``s'``); None: one-step targets.
+
+    Written straight into the plan's columns: on big data each (N, d) temporary would cost hundreds of MB.
+    """
     gamma, nt = rule.gamma, split.nonterminal
     scale = gamma if rule.residual else 1.0  # V and T in mu units are phi-terms + gamma * readout in residual mode
-    offset = th.zeros_like(split.phi) if rule.residual else split.phi.clone()  # residual: phi moves to the prediction
-    if rule.residual:
-        offset += gamma * nt * tables.exp_phi
+    offset = plan.floats[:, plan._offset]  # a view: filled in place
+    if rule.residual:  # phi(s, a) moves to the prediction side; E_pi phi(s', .) is a constant of the policy
+        offset.copy_(tables.exp_phi).mul_(gamma * nt)
+    else:
+        offset.copy_(split.phi)
     taken_coef = th.zeros_like(nt)
-    if next_returns is not None:
-        trace = gamma * nt * rule.trace * tables.next_prob
-        known = next_returns - split.phi_next if rule.residual else next_returns
-        offset += trace * known
+    if returns is not None:
+        trace = gamma * nt * rule.trace * tables.next_prob  # 0 where the data end at s'
+        offset[:-1].addcmul_(trace[:-1], returns[1:])
+        if rule.residual:
+            offset.addcmul_(trace, split.phi_next, value=-1.0)
         taken_coef = -trace * scale
-    columns = plan._offset
-    plan.floats[:, columns] = offset
-    plan.floats[:, columns.stop] = (gamma * nt * scale).squeeze(1)
-    plan.floats[:, columns.stop + 1] = taken_coef.squeeze(1)
+    plan.floats[:, plan._offset.stop] = (gamma * nt * scale).squeeze(1)
+    plan.floats[:, plan._offset.stop + 1] = taken_coef.squeeze(1)
 
 
 def step_batch(

@@ -38,12 +38,8 @@ from sb3_batchirl.common.offline import (
 )
 from sb3_batchirl.common.optim import clip_grad_norm
 from sb3_batchirl.data.buffer import DemonstrationBuffer
-from sb3_batchirl.offline_dqn.policies import (
-    DEFAULT_BCQ_THRESHOLD,
-    OfflineQPolicy,
-    masked_argmax,
-    raw_obs_to_flat,
-)
+from sb3_batchirl.offline_dqn.losses import DoubleDQNLoss
+from sb3_batchirl.offline_dqn.policies import DEFAULT_BCQ_THRESHOLD, OfflineQPolicy, raw_obs_to_flat
 
 SelfOfflineDDQN = TypeVar("SelfOfflineDDQN", bound="OfflineDDQN")
 RewardFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -220,30 +216,6 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
         else:
             self._generator.manual_seed(int(self.seed))
 
-    def _loss(self, batch: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """Loss of one minibatch and its detached stats ``[loss, td_loss, cql loss (0 without CQL), mean Q(s, a)]``."""
-        d = self.policy.obs_dim
-        obs, next_obs = batch[:, :d], batch[:, d : 2 * d]
-        rewards, terminals = batch[:, 2 * d], batch[:, 2 * d + 1]
-        q = self.q_net(obs)
-        extra = th.zeros((), device=batch.device)
-        next_mask = batch[:, 2 * d + 2 :] > 0.5 if self.policy.behaviour_net is not None else None
-        with th.no_grad():  # s' only feeds the target: no graph, and backward stays half the size
-            best_next = masked_argmax(self.q_net(next_obs), next_mask)
-            q_next = self.q_net_target(next_obs).gather(1, best_next[:, None]).squeeze(1)
-            # 1-step Double-DQN target: y = r + gamma * (1 - terminal) * Q_target(s', argmax_a' Q_online(s', a')),
-            # the argmax over BCQ-allowed actions only; time-limit ends have terminal = 0 and bootstrap.
-            target = rewards + self.gamma * (1.0 - terminals) * q_next
-        q_data = q.gather(1, actions[:, None]).squeeze(1)
-        td_loss = functional.smooth_l1_loss(q_data, target)  # Huber, as SB3's DQN
-        if self.behaviour == "cql":
-            # CQL(H) (Kumar et al. 2020, eq. 4): push down a soft max over all actions, up the data's action.
-            extra = (th.logsumexp(q, dim=1) - q_data).mean()
-            loss = td_loss + self.cql_alpha * extra
-        else:
-            loss = td_loss
-        return loss, th.stack([loss, td_loss, extra, q_data.mean()]).detach()
-
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         """Run ``gradient_steps`` updates on minibatches of ``batch_size`` drawn with the seeded generator.
 
@@ -258,6 +230,8 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
         steps = min(gradient_steps, max(1, _CHUNK_BYTES // (batch_size * packed.shape[1] * 4)))
         callback = self._train_callback
         first = self.num_timesteps
+        cql_alpha = self.cql_alpha if self.behaviour == "cql" else 0.0
+        loss_fn = DoubleDQNLoss(self.policy.obs_dim, self.gamma, self.policy.behaviour_net is not None, cql_alpha)
         stats = th.empty((gradient_steps, 4), device=self.device)
         done, self._stop_requested = 0, False
         while done < gradient_steps and not self._stop_requested:
@@ -265,7 +239,7 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
             idx = th.randint(len(all_actions), (steps, batch_size), generator=self._generator, device=self.device)
             batches, actions = packed[idx], all_actions[idx]  # one gather per chunk, not per step
             for i in range(steps):
-                loss, stats[done] = self._loss(batches[i], actions[i])
+                loss, stats[done] = loss_fn(self.q_net, self.q_net_target, batches[i], actions[i])
                 self.policy.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 if self.max_grad_norm is not None:
