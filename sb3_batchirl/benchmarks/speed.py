@@ -37,7 +37,7 @@ import torch as th
 from torch import nn
 from torch.nn import functional
 
-from sb3_batchirl.common.optim import clip_grad_norm
+from sb3_batchirl.common.training import clip_grad_norm
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.data.bundled import load_demonstrations
 

@@ -15,14 +15,12 @@ from __future__ import annotations
 
 import inspect
 import io
-import math
 import os
 import time
 import warnings
 from collections import deque
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -165,51 +163,6 @@ def relabel_rewards(
         bad = int(np.flatnonzero(~np.isfinite(rewards))[0])
         raise ValueError(f"reward_fn returned a non-finite reward ({rewards[bad]}) for transition {bad}")
     return th.as_tensor(rewards, dtype=th.float32, device=device)
-
-
-@contextmanager
-def torch_cpu_threads(n_threads: int | None, device: th.device) -> Iterator[None]:
-    """Cap torch's intra-op threads on CPU for a block, restoring the old count after it.
-
-    Small MLP updates are dominated by per-op overhead: extra threads only add synchronisation, and when
-    the cores are shared they make each step several times slower (measured: 2.3 ms vs 30-90 ms per step).
-
-    :param n_threads: threads to use, or None to leave torch's setting alone
-    :param device: the training device; nothing changes unless it is the CPU
-    """
-    previous = th.get_num_threads()
-    if n_threads is None or device.type != "cpu" or n_threads == previous:
-        yield
-        return
-    th.set_num_threads(n_threads)
-    try:
-        yield
-    finally:
-        th.set_num_threads(previous)
-
-
-@dataclass
-class PatienceStopper:
-    """Early stopping: ``update(error)`` is True once ``patience`` checks in a row failed to lower the best
-    error by more than ``min_delta``.
-
-    :param patience: checks without improvement tolerated
-    :param min_delta: smallest decrease that counts as an improvement
-    """
-
-    patience: int
-    min_delta: float = 0.0
-    best: float = math.inf
-    bad_checks: int = 0
-
-    def update(self, error: float) -> bool:
-        """Record one check; return whether to stop."""
-        if error < self.best - self.min_delta:
-            self.best, self.bad_checks = error, 0
-        else:
-            self.best = min(self.best, error)
-            self.bad_checks += 1
-        return self.bad_checks >= self.patience
 
 
 @contextmanager

@@ -17,10 +17,9 @@ import torch as th
 from stable_baselines3.common.utils import get_device
 from torch import nn
 
-from sb3_batchirl.common.offline import torch_cpu_threads
-from sb3_batchirl.common.optim import clip_grad_norm
 from sb3_batchirl.common.policies import action_probabilities
 from sb3_batchirl.common.preprocessing import obs_array_to_tensor
+from sb3_batchirl.common.training import clip_grad_norm, torch_cpu_threads
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.dsfn.policies import (
     FeatureMap,

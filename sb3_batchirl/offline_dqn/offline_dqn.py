@@ -29,14 +29,12 @@ from torch.nn import functional
 
 from sb3_batchirl.common.offline import (
     OfflineLearnMixin,
-    PatienceStopper,
     as_demonstration_buffer,
     check_discrete_actions,
     decode_policy_kwargs,
     relabel_rewards,
-    torch_cpu_threads,
 )
-from sb3_batchirl.common.optim import clip_grad_norm
+from sb3_batchirl.common.training import PatienceStopper, clip_grad_norm, torch_cpu_threads
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.offline_dqn.losses import DoubleDQNLoss
 from sb3_batchirl.offline_dqn.policies import DEFAULT_BCQ_THRESHOLD, OfflineQPolicy, raw_obs_to_flat

@@ -19,9 +19,9 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.utils import get_device
 from torch import nn
 
-from sb3_batchirl.common.offline import torch_cpu_threads
 from sb3_batchirl.common.preprocessing import flat_obs_dim
 from sb3_batchirl.common.save_util import ModelFileError, load_archive, save_archive, space_from_dict, space_to_dict
+from sb3_batchirl.common.training import torch_cpu_threads
 from sb3_batchirl.common.type_aliases import DemoTensors
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.features import StateActionFeatures
