@@ -186,6 +186,48 @@ def bare_dsfn_rate(buffer: DemonstrationBuffer, steps: int, seed: int = 0) -> fl
     return _rate(loop, steps)
 
 
+def bare_dsfn_robust_rate(buffer: DemonstrationBuffer, steps: int, seed: int = 0) -> float:
+    """Updates per second of the robust DSFN update in a bare loop on the same network and folded rows.
+
+    The tree-backup pass every ``refresh_interval`` updates is DSFN's own (``targets`` and ``set_returns``), so the
+    comparison measures the per-update overhead; the update itself is written inline.
+    """
+    from sb3_batchirl.dsfn.policies import policy_tables
+    from sb3_batchirl.dsfn.steps import set_returns, step_plan
+
+    dsfn = _dsfn(buffer, "robust", steps, seed)
+    net = copy.deepcopy(dsfn.network)
+    target = copy.deepcopy(net).requires_grad_(False)
+    online, offline = list(net.parameters()), list(target.parameters())
+    optimizer = th.optim.Adam(online, lr=3e-3, eps=1e-4, fused=True)
+    n = buffer.n_actions
+    tables = policy_tables(lambda o: np.full((len(o), n), 1.0 / n), dsfn.train, dsfn.feature_map, False)
+    plan = step_plan(dsfn.rule, dsfn.train, tables)
+    o, cols, gamma = plan.obs_dim, plan._offset, dsfn.gamma
+    rows = th.arange(DSFN_BATCH)
+    gen = th.Generator().manual_seed(seed)
+
+    def loop(k: int) -> None:
+        for i, idx in enumerate(th.randint(len(dsfn.train.obs), (k, DSFN_BATCH), generator=gen)):
+            if i % dsfn.refresh_interval == 0:
+                set_returns(plan, dsfn.rule, dsfn.train, tables, dsfn.rule.targets(target, dsfn.train, tables)[0])
+            batch, acts = plan.floats[idx], plan.longs[idx]
+            with th.no_grad():  # y = offset + v * E_pi C(s', .) + k * C(s', a_next), C clamped to mu's box
+                out = target(batch[:, o : 2 * o]).clamp(dsfn.low, dsfn.high)
+                value = th.bmm(batch[:, 2 * o : 2 * o + n].unsqueeze(1), out).squeeze(1)
+                y = batch[:, cols] + batch[:, cols.stop : cols.stop + 1] * value
+                y = y + batch[:, cols.stop + 1 :] * out[rows, acts[:, 1]]
+            loss = functional.mse_loss(gamma * net(batch[:, :o])[rows, acts[:, 0]], y)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            clip_grad_norm(online, 10.0)
+            optimizer.step()
+            with th.no_grad():
+                th._foreach_lerp_(offline, online, dsfn.tau)
+
+    return _rate(loop, steps)
+
+
 def throughput(steps: int, seed: int = 0) -> dict[str, float]:
     """Every update rate, in updates per second, on 10 bundled CartPole-v1 trajectories."""
     buffer = load_demonstrations(ENV_ID).subsample(10, seed=seed)
@@ -198,6 +240,7 @@ def throughput(steps: int, seed: int = 0) -> dict[str, float]:
         "dsfn_plain": dsfn_rate(buffer, "plain", steps, seed),
         "bare_dsfn_plain": bare_dsfn_rate(buffer, steps, seed),
         "dsfn_robust": dsfn_rate(buffer, "robust", steps, seed),
+        "bare_dsfn_robust": bare_dsfn_robust_rate(buffer, steps, seed),
     }
 
 
@@ -257,7 +300,7 @@ def print_tables(result: dict[str, Any]) -> None:
         sb3 = rates["sb3_dqn_train"]
         print(f"{'update':<22}{'steps/s':>10}{'vs SB3 DQN.train':>18}{'vs bare loop':>14}")
         bare_of = {"offline_ddqn_none": "bare_ddqn_none", "offline_ddqn_bcq": "bare_ddqn_bcq",
-                   "dsfn_plain": "bare_dsfn_plain"}  # fmt: skip
+                   "dsfn_plain": "bare_dsfn_plain", "dsfn_robust": "bare_dsfn_robust"}  # fmt: skip
         for name, rate in rates.items():
             bare = f"{rate / rates[bare_of[name]]:>14.2f}" if name in bare_of else ""
             print(f"{name:<22}{rate:>10.0f}{rate / sb3:>18.2f}{bare}")
