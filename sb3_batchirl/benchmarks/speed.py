@@ -203,7 +203,7 @@ def bare_dsfn_robust_rate(buffer: DemonstrationBuffer, steps: int, seed: int = 0
     n = buffer.n_actions
     tables = policy_tables(lambda o: np.full((len(o), n), 1.0 / n), dsfn.train, dsfn.feature_map, False)
     plan = step_plan(dsfn.rule, dsfn.train, tables)
-    o, cols, gamma = plan.obs_dim, plan._offset, dsfn.gamma
+    o, cols, gamma = plan.obs_dim, plan.offset_columns, dsfn.gamma
     rows = th.arange(DSFN_BATCH)
     gen = th.Generator().manual_seed(seed)
 

@@ -35,7 +35,8 @@ class StepPlan:
     gamma: float
 
     @property
-    def _offset(self) -> slice:
+    def offset_columns(self) -> slice:
+        """Columns of ``offset`` in ``floats``; ``v`` and ``k`` are the two right after."""
         start = 2 * self.obs_dim + self.n_actions
         return slice(start, start + self.dim)
 
@@ -62,7 +63,7 @@ def set_returns(
     """
     gamma, nt = rule.gamma, split.nonterminal
     scale = gamma if rule.residual else 1.0  # V and T in mu units are phi-terms + gamma * readout in residual mode
-    offset = plan.floats[:, plan._offset]  # a view: filled in place
+    offset = plan.floats[:, plan.offset_columns]  # a view: filled in place
     if rule.residual:  # phi(s, a) moves to the prediction side; E_pi phi(s', .) is a constant of the policy
         offset.copy_(tables.exp_phi).mul_(gamma * nt)
     else:
@@ -74,8 +75,8 @@ def set_returns(
         if rule.residual:
             offset.addcmul_(trace, split.phi_next, value=-1.0)
         taken_coef = -trace * scale
-    plan.floats[:, plan._offset.stop] = (gamma * nt * scale).squeeze(1)
-    plan.floats[:, plan._offset.stop + 1] = taken_coef.squeeze(1)
+    plan.floats[:, plan.offset_columns.stop] = (gamma * nt * scale).squeeze(1)
+    plan.floats[:, plan.offset_columns.stop + 1] = taken_coef.squeeze(1)
 
 
 def step_batch(
@@ -84,7 +85,7 @@ def step_batch(
     """Rows ``idx``: ``(s, a, y)`` with ``y`` the TD target of the network's raw readout at ``(s, a)`` (times
     ``gamma`` in residual mode, see :func:`predict`)."""
     rows, acts = plan.floats[idx], plan.longs[idx]
-    o, n_actions, columns = plan.obs_dim, plan.n_actions, plan._offset
+    o, n_actions, columns = plan.obs_dim, plan.n_actions, plan.offset_columns
     with th.no_grad():
         out = rule.clamp(target_net(rows[:, o : 2 * o]))
         value = th.bmm(rows[:, 2 * o : 2 * o + n_actions].unsqueeze(1), out).squeeze(1)
