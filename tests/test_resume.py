@@ -22,6 +22,7 @@ from sb3_batchirl.common.save_util import ModelFileError
 from sb3_batchirl.dsfn.dsfn import DSFN
 from sb3_batchirl.irl import batch_irl
 from sb3_batchirl.irl.checkpoint import CheckpointMismatchError, read_checkpoint
+from sb3_batchirl.offline_dqn.losses import DoubleDQNLoss
 from sb3_batchirl.offline_dqn.offline_dqn import OfflineDDQN
 from sb3_batchirl.tril.policies import TRILNetwork
 from sb3_batchirl.tril.tril import TRIL
@@ -278,7 +279,7 @@ def _nan_weights(solution: Any) -> Any:
 NAN_CASES: dict[str, tuple[Callable[[pytest.MonkeyPatch], None], int, tuple[str, int] | None]] = {
     "TRIL": (_nan_tril_loss, 0, None),
     "QP": (_nan_after_calls(batch_irl, "max_margin_weights", 1, _nan_weights), 1, ("iteration", 0)),
-    "OfflineDDQN": (_nan_after_calls(OfflineDDQN, "_loss", 70, _nan_loss), 2, ("iteration", 1)),
+    "OfflineDDQN": (_nan_after_calls(DoubleDQNLoss, "__call__", 70, _nan_loss), 2, ("iteration", 1)),
     "DSFN": (_nan_after_calls(DSFN, "evaluate", 3, _nan_mu), 2, ("iteration", 1)),
 }
 
