@@ -302,3 +302,17 @@ def test_nan_names_component_and_iteration_and_keeps_checkpoint(
     assert (saved.stage, saved.iterations_done) == kept
     if component == "DSFN":  # the kept checkpoint is good: resuming without the fault ends as the clean run
         assert_same_run(make(demos).learn(resume_from=path), reference)
+
+
+def test_result_does_not_depend_on_torch_threads_outside(demos: DemonstrationBuffer) -> None:
+    # A resumed run may continue in a process with another torch thread count (pytest workers cap it at 1, a
+    # fresh process has one per core); every learner runs its sums on its own cpu_threads, so both agree.
+    previous = th.get_num_threads()
+    try:
+        runs = []
+        for threads in (1, 2):
+            th.set_num_threads(threads)
+            runs.append(make(demos).learn())
+    finally:
+        th.set_num_threads(previous)
+    assert_same_run(runs[0], runs[1])

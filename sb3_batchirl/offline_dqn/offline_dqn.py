@@ -291,7 +291,10 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
         :param progress_bar: show a progress bar over gradient steps (needs ``rich``; no env needed)
         :return: self
         """
-        self._prepare_data()  # rewards relabelled once per learn, for every transition
+        # Rewards relabelled once per learn, for every transition, on the same thread count as training: a
+        # reduction split over more threads rounds differently, and a resumed run must match bit for bit.
+        with torch_cpu_threads(self.cpu_threads, self.device):
+            self._prepare_data()
         self._val_data, self._stopper = None, PatienceStopper(self.patience, self.min_delta)
         # Rebinding total_timesteps matters: callbacks (the progress bar) read it from locals().
         total_timesteps, cb = self._setup_offline_learn(
