@@ -267,7 +267,7 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
         self.logger.record("train/td_loss", td)
         if self.behaviour == "cql":
             self.logger.record("train/cql_loss", extra)
-        elif self.behaviour == "bcq":  # the behaviour fit's, made once before Q-learning
+        elif self.behaviour == "bcq" and np.isfinite(self.behaviour_loss):  # the fit's (this process's, if any)
             self.logger.record("train/bcq_loss", self.behaviour_loss)
         self.logger.record("train/q_mean", q_mean)
 
