@@ -18,6 +18,15 @@ def test_throughput_measures_every_update() -> None:
     assert all(rate > 0 for rate in rates.values())
 
 
+def test_interleaved_rates_time_every_update_in_turn() -> None:
+    calls: list[tuple[str, int]] = []
+    updates = {name: (lambda n, name=name: calls.append((name, n))) for name in ("a", "b")}
+    rates = speed.interleaved_rates(updates, steps=7, warmup=2, repeats=3)
+    assert set(rates) == {"a", "b"} and all(rate > 0 for rate in rates.values())
+    # one warm-up each, then rounds of a, b: a slow spell cannot fall on one update's timings alone
+    assert calls == [("a", 2), ("b", 2)] + [("a", 7), ("b", 7)] * 3
+
+
 def test_main_writes_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "speed.json"
     speed.main(["--steps", "10", "--sizes", "--out", str(out)])

@@ -2,7 +2,7 @@
 end-to-end wall time, score and peak memory at growing data sizes.
 
 Throughput is measured in one process on the same data (bundled CartPole-v1 demonstrations), the same network and
-the same batch size, one torch thread each:
+the same batch size, one torch thread each, timed round-robin (best of 3 rounds):
 
 - ``OfflineDDQN.train`` with ``behaviour="none"`` (plain Double DQN, the update SB3's DQN makes plus the
   Double-DQN argmax and Polyak step), and with the default ``"bcq"`` (the support mask of each next state, from
@@ -46,15 +46,22 @@ ODQN_NET, ODQN_BATCH = [128, 128], 64  # OfflineDDQN's defaults (paper Table 2)
 DSFN_BATCH = 32  # DSFN's default
 
 
-def _rate(step: Callable[[int], None], steps: int, warmup: int = 200, repeats: int = 3) -> float:
-    """Best of ``repeats`` timings of ``step(steps)`` in updates per second (the best is the least disturbed)."""
-    step(warmup)
-    best = np.inf
+def interleaved_rates(updates: dict[str, Callable[[int], None]], steps: int, warmup: int = 200,
+                      repeats: int = 3) -> dict[str, float]:
+    """Updates per second of each ``update(n)``: the best of ``repeats`` timings of ``steps`` updates.
+
+    The timings go round-robin (every update once, then again), so a slow spell of a shared machine falls on
+    all of them alike instead of on whichever ran then: the ratios are what the benchmark reports.
+    """
+    for update in updates.values():
+        update(warmup)
+    best = dict.fromkeys(updates, np.inf)
     for _ in range(repeats):
-        began = time.perf_counter()
-        step(steps)
-        best = min(best, time.perf_counter() - began)
-    return steps / best
+        for name, update in updates.items():
+            began = time.perf_counter()
+            update(steps)
+            best[name] = min(best[name], time.perf_counter() - began)
+    return {name: steps / seconds for name, seconds in best.items()}
 
 
 def _offline_ddqn(buffer: DemonstrationBuffer, behaviour: str, seed: int) -> Any:
@@ -65,14 +72,14 @@ def _offline_ddqn(buffer: DemonstrationBuffer, behaviour: str, seed: int) -> Any
                        seed=seed, device="cpu")  # fmt: skip
 
 
-def offline_ddqn_rate(buffer: DemonstrationBuffer, behaviour: str, steps: int, seed: int = 0) -> float:
-    """Updates per second of ``OfflineDDQN.train``."""
+def offline_ddqn_update(buffer: DemonstrationBuffer, behaviour: str, seed: int = 0) -> Callable[[int], None]:
+    """``n -> OfflineDDQN.train(n)``."""
     model = _offline_ddqn(buffer, behaviour, seed)
-    return _rate(lambda n: model.train(n, ODQN_BATCH), steps)
+    return lambda n: model.train(n, ODQN_BATCH)
 
 
-def sb3_dqn_rate(buffer: DemonstrationBuffer, steps: int, seed: int = 0) -> float:
-    """Updates per second of SB3's ``DQN.train`` on the same transitions, network and batch size."""
+def sb3_dqn_update(buffer: DemonstrationBuffer, seed: int = 0) -> Callable[[int], None]:
+    """``n -> DQN.train(n)``, SB3's own, on the same transitions, network and batch size."""
     import gymnasium as gym
     from stable_baselines3 import DQN
     from stable_baselines3.common.logger import configure
@@ -82,11 +89,11 @@ def sb3_dqn_rate(buffer: DemonstrationBuffer, steps: int, seed: int = 0) -> floa
                 seed=seed, device="cpu")  # fmt: skip
     model.replay_buffer = buffer  # a ReplayBuffer subclass: SB3's own sample() serves the minibatches
     model.set_logger(configure(None, [""]))
-    return _rate(lambda n: model.train(gradient_steps=n, batch_size=ODQN_BATCH), steps)
+    return lambda n: model.train(gradient_steps=n, batch_size=ODQN_BATCH)
 
 
-def bare_ddqn_rate(buffer: DemonstrationBuffer, behaviour: str, steps: int, seed: int = 0) -> float:
-    """Updates per second of the same update as ``OfflineDDQN.train`` in a bare loop (same networks, optimizer).
+def bare_ddqn_update(buffer: DemonstrationBuffer, behaviour: str, seed: int = 0) -> Callable[[int], None]:
+    """The same update as ``OfflineDDQN.train`` in a bare loop (same networks, optimizer).
 
     For BCQ the loop reads the model's own next-state masks, made once per ``learn`` by its frozen behaviour
     network, as ``OfflineDDQN`` does.
@@ -122,7 +129,7 @@ def bare_ddqn_rate(buffer: DemonstrationBuffer, behaviour: str, steps: int, seed
             with th.no_grad():
                 th._foreach_lerp_(offline, params, 0.01)
 
-    return _rate(loop, steps)
+    return loop
 
 
 def behaviour_fit_seconds(buffer: DemonstrationBuffer, seed: int = 0) -> float:
@@ -144,8 +151,8 @@ def _dsfn(buffer: DemonstrationBuffer, mode: str, steps: int, seed: int) -> Any:
     return dsfn
 
 
-def dsfn_rate(buffer: DemonstrationBuffer, mode: str, steps: int, seed: int = 0) -> float:
-    """Updates per second of ``DSFN.evaluate`` for a uniform policy (including its one table pass per call)."""
+def dsfn_update(buffer: DemonstrationBuffer, mode: str, steps: int, seed: int = 0) -> Callable[[int], None]:
+    """``n -> DSFN.evaluate`` of a uniform policy for ``n`` updates (including its one table pass per call)."""
     dsfn = _dsfn(buffer, mode, steps, seed)
     n = buffer.n_actions
 
@@ -156,11 +163,11 @@ def dsfn_rate(buffer: DemonstrationBuffer, mode: str, steps: int, seed: int = 0)
         dsfn.max_steps = dsfn.eval_interval = k
         dsfn.evaluate(uniform)
 
-    return _rate(run, steps)
+    return run
 
 
-def bare_dsfn_rate(buffer: DemonstrationBuffer, steps: int, seed: int = 0) -> float:
-    """Updates per second of the plain DSFN update (Eqn. 2, uniform policy) in a bare loop on the same network."""
+def bare_dsfn_update(buffer: DemonstrationBuffer, steps: int, seed: int = 0) -> Callable[[int], None]:
+    """The plain DSFN update (Eqn. 2, uniform policy) in a bare loop on the same network."""
     dsfn = _dsfn(buffer, "plain", steps, seed)
     net = copy.deepcopy(dsfn.network)
     target = copy.deepcopy(net).requires_grad_(False)
@@ -183,11 +190,11 @@ def bare_dsfn_rate(buffer: DemonstrationBuffer, steps: int, seed: int = 0) -> fl
             with th.no_grad():
                 th._foreach_lerp_(offline, online, dsfn.tau)
 
-    return _rate(loop, steps)
+    return loop
 
 
-def bare_dsfn_robust_rate(buffer: DemonstrationBuffer, steps: int, seed: int = 0) -> float:
-    """Updates per second of the robust DSFN update in a bare loop on the same network and folded rows.
+def bare_dsfn_robust_update(buffer: DemonstrationBuffer, steps: int, seed: int = 0) -> Callable[[int], None]:
+    """The robust DSFN update in a bare loop on the same network and folded rows.
 
     The tree-backup pass every ``refresh_interval`` updates is DSFN's own (``targets`` and ``set_returns``), so the
     comparison measures the per-update overhead; the update itself is written inline.
@@ -225,23 +232,24 @@ def bare_dsfn_robust_rate(buffer: DemonstrationBuffer, steps: int, seed: int = 0
             with th.no_grad():
                 th._foreach_lerp_(offline, online, dsfn.tau)
 
-    return _rate(loop, steps)
+    return loop
 
 
 def throughput(steps: int, seed: int = 0) -> dict[str, float]:
     """Every update rate, in updates per second, on 10 bundled CartPole-v1 trajectories."""
     buffer = load_demonstrations(ENV_ID).subsample(10, seed=seed)
-    return {
-        "sb3_dqn_train": sb3_dqn_rate(buffer, steps, seed),
-        "offline_ddqn_none": offline_ddqn_rate(buffer, "none", steps, seed),
-        "bare_ddqn_none": bare_ddqn_rate(buffer, "none", steps, seed),
-        "offline_ddqn_bcq": offline_ddqn_rate(buffer, "bcq", steps, seed),
-        "bare_ddqn_bcq": bare_ddqn_rate(buffer, "bcq", steps, seed),
-        "dsfn_plain": dsfn_rate(buffer, "plain", steps, seed),
-        "bare_dsfn_plain": bare_dsfn_rate(buffer, steps, seed),
-        "dsfn_robust": dsfn_rate(buffer, "robust", steps, seed),
-        "bare_dsfn_robust": bare_dsfn_robust_rate(buffer, steps, seed),
+    updates = {
+        "sb3_dqn_train": sb3_dqn_update(buffer, seed),
+        "offline_ddqn_none": offline_ddqn_update(buffer, "none", seed),
+        "bare_ddqn_none": bare_ddqn_update(buffer, "none", seed),
+        "offline_ddqn_bcq": offline_ddqn_update(buffer, "bcq", seed),
+        "bare_ddqn_bcq": bare_ddqn_update(buffer, "bcq", seed),
+        "dsfn_plain": dsfn_update(buffer, "plain", steps, seed),
+        "bare_dsfn_plain": bare_dsfn_update(buffer, steps, seed),
+        "dsfn_robust": dsfn_update(buffer, "robust", steps, seed),
+        "bare_dsfn_robust": bare_dsfn_robust_update(buffer, steps, seed),
     }
+    return interleaved_rates(updates, steps)
 
 
 def _peak_rss_mb() -> float:
