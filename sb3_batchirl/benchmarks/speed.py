@@ -166,13 +166,18 @@ def dsfn_update(buffer: DemonstrationBuffer, mode: str, steps: int, seed: int = 
     return run
 
 
-def bare_dsfn_update(buffer: DemonstrationBuffer, steps: int, seed: int = 0) -> Callable[[int], None]:
-    """The plain DSFN update (Eqn. 2, uniform policy) in a bare loop on the same network."""
-    dsfn = _dsfn(buffer, "plain", steps, seed)
+def _bare_networks(dsfn: Any, lr: float) -> tuple[nn.Module, nn.Module, list[th.Tensor], list[th.Tensor], Any]:
+    """Copies of a DSFN's network for a bare loop: (online, frozen target, their parameters, fused Adam)."""
     net = copy.deepcopy(dsfn.network)
     target = copy.deepcopy(net).requires_grad_(False)
     online, offline = list(net.parameters()), list(target.parameters())
-    optimizer = th.optim.Adam(online, lr=3e-4, eps=1e-4, fused=True)
+    return net, target, online, offline, th.optim.Adam(online, lr=lr, eps=1e-4, fused=True)
+
+
+def bare_dsfn_update(buffer: DemonstrationBuffer, steps: int, seed: int = 0) -> Callable[[int], None]:
+    """The plain DSFN update (Eqn. 2, uniform policy) in a bare loop on the same network."""
+    dsfn = _dsfn(buffer, "plain", steps, seed)
+    net, target, online, offline, optimizer = _bare_networks(dsfn, lr=3e-4)
     tr = dsfn.train
     probs = th.full((len(tr.obs), buffer.n_actions), 1.0 / buffer.n_actions)
     rows = th.arange(DSFN_BATCH)
@@ -203,10 +208,7 @@ def bare_dsfn_robust_update(buffer: DemonstrationBuffer, steps: int, seed: int =
     from sb3_batchirl.dsfn.steps import set_returns, step_plan
 
     dsfn = _dsfn(buffer, "robust", steps, seed)
-    net = copy.deepcopy(dsfn.network)
-    target = copy.deepcopy(net).requires_grad_(False)
-    online, offline = list(net.parameters()), list(target.parameters())
-    optimizer = th.optim.Adam(online, lr=3e-3, eps=1e-4, fused=True)
+    net, target, online, offline, optimizer = _bare_networks(dsfn, lr=3e-3)
     n = buffer.n_actions
     tables = policy_tables(lambda o: np.full((len(o), n), 1.0 / n), dsfn.train, dsfn.feature_map, False)
     plan = step_plan(dsfn.rule, dsfn.train, tables)
