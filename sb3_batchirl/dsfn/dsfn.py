@@ -21,6 +21,7 @@ from sb3_batchirl.common.policies import action_probabilities
 from sb3_batchirl.common.preprocessing import obs_array_to_tensor
 from sb3_batchirl.common.training import clip_grad_norm, torch_cpu_threads
 from sb3_batchirl.data.buffer import DemonstrationBuffer
+from sb3_batchirl.dsfn.model_rows import TransitionModel, with_model_rows
 from sb3_batchirl.dsfn.policies import (
     FeatureMap,
     PolicyTables,
@@ -132,6 +133,9 @@ class DSFN:
         start's data action, the tree-backup return along its trajectory (the data's continuation as far as ``pi``
         follows it, then the target network's bootstrap) and the network for the other actions; ``"network"``
         reads the network for every action. Start states given to :meth:`evaluate` always use the network
+    :param transition_model: ``(obs, actions) -> next obs`` (numpy, raw observations): adds, for every data state
+        and every action the data did not take there, a row with the one-step target at the predicted next state
+        (see :mod:`sb3_batchirl.dsfn.model_rows`); None trains on the data's rows only
     :param num_threads: torch threads while training (these tiny networks run fastest on one); None keeps torch's
     :param device: torch device or ``"auto"``
     :param seed: seeds the network initialisation and the minibatch stream
@@ -164,6 +168,7 @@ class DSFN:
         refresh_interval: int | None = None,
         feature_bounds: tuple[np.ndarray, np.ndarray] | None = None,
         start_estimate: str = "tree_backup",
+        transition_model: TransitionModel | None = None,
         num_threads: int | None = 1,
         device: th.device | str = "auto",
         seed: int | None = None,
@@ -200,6 +205,10 @@ class DSFN:
         if validation_buffer is not None:
             self.val = transition_tensors(validation_buffer, self.feature_map, self.device)
         self.raw_start_obs = buffer.flat()["observations"][buffer.traj_starts]
+        if transition_model is not None:  # after val: the stopping rule keeps measuring on the data's rows alone
+            self.train = with_model_rows(
+                self.train, buffer.flat()["observations"], transition_model, self.feature_map, self._obs_space
+            )
         self._start_rows = th.as_tensor(np.asarray(buffer.traj_starts), dtype=th.long, device=self.device)
         self.low, self.high = mu_box(
             self.feature_map, th.cat([self.train.obs, self.train.next_obs]), gamma, feature_bounds

@@ -277,7 +277,7 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         if not np.all(np.isfinite(self.mu_expert)):
             raise FloatingPointError(f"BatchIRL iteration 0, feature map: mu_E is NaN/inf{self._writer.note()}")
         self._estimator = make_estimator(self.estimator, train, val, fm, self.gamma, self.seed, self.device,
-                                         self.estimator_kwargs)  # fmt: skip
+                                         self.estimator_kwargs, self.tril)  # fmt: skip
         policy_class: Any = self.policy_class  # an OfflineQPolicy class: _setup_model built one
         self._solver = OfflineDDQN(policy_class, train, gamma=self.gamma, seed=self.seed, device=self.device,
                                    policy_kwargs=self.policy_kwargs, **self.solver_kwargs)  # fmt: skip

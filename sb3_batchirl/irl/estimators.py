@@ -113,15 +113,28 @@ def make_estimator(
     seed: int | None,
     device: th.device,
     kwargs: dict[str, Any],
+    tril: Any = None,
 ) -> Any:
-    """An off-policy feature-expectation estimator with ``evaluate(policy, warm_start) -> result.mu``."""
+    """An off-policy feature-expectation estimator with ``evaluate(policy, warm_start) -> result.mu``.
+
+    :param tril: the run's fitted :class:`~sb3_batchirl.tril.TRIL`, for ``transition_model="tril"``
+    """
     if kind == "dsfn":
         from sb3_batchirl.dsfn.dsfn import DSFN
 
         if isinstance(kwargs.get("activation_fn"), str):  # configs and saved models keep names, never classes
             kwargs = {**kwargs, "activation_fn": resolve_activation(kwargs["activation_fn"])}
-        if kwargs.get("mode", "robust") == "robust":  # the paper's plain estimator stays as published
-            # None (a config's "null") means "the default", here BatchIRL's, not DSFN's
+        model = kwargs.get("transition_model")
+        if model == "tril":  # configs and saved models name the model; the callable is rebuilt from TRIL
+            if tril is None:
+                raise ValueError('transition_model="tril" needs the TRIL warm start (features="tril" runs it)')
+            kwargs = {**kwargs, "transition_model": tril.transition_model()}
+        elif model is not None and not callable(model):
+            raise ValueError(f'transition_model must be "tril", a callable (obs, actions) -> next obs or None, '
+                             f"got {model!r}")  # fmt: skip
+        if kwargs.get("mode", "robust") == "robust" and kwargs.get("transition_model") is None:
+            # None (a config's "null") means "the default", here BatchIRL's, not DSFN's; with a model the rows
+            # it adds value the untaken actions, and the one-deviation prior would pull against them
             kwargs = {**kwargs, **{k: v for k, v in EXPERT_DATA_DSFN.items() if kwargs.get(k) is None}}
         return DSFN(train, feature_map, gamma=gamma, validation_buffer=val, seed=seed, device=device, **kwargs)
     if kind == "lstd_mu":

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -246,6 +247,26 @@ class TRIL:
         """``pi_0(a | s)`` for raw observations: (B, n_actions) numpy array."""
         return self.policy.action_probabilities(observations)
 
+    def transition_model(self) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+        """The transition channel's mean as a model for DSFN: raw observations (B, *obs_shape) and env actions (B,)
+        -> predicted next observations, same shape (numpy in and out; Box observation spaces only).
+
+        :raises ValueError: for a non-Box observation space, whose next observation a Gaussian cannot produce
+        """
+        if not isinstance(self.observation_space, spaces.Box):
+            raise ValueError(f"a transition model needs a Box observation space, got {self.observation_space!r}")
+        network, shape, start = self.network, self.observation_space.shape, self._action_start
+
+        @th.no_grad()
+        def model(observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
+            obs = th.as_tensor(np.asarray(observations, dtype=np.float32), device=self.device).reshape(len(actions), -1)
+            acts = th.as_tensor(np.asarray(actions).reshape(-1) - start, device=self.device)
+            mean, _ = network.transition(obs, acts)  # the normalised next state
+            raw = mean * network.normalizer.std + network.normalizer.mean
+            return raw.cpu().numpy().reshape(len(actions), *shape)
+
+        return model
+
     def state_features(self) -> StateEncoder:
         """A frozen copy of the trunk: flattened observation tensor (B, obs_dim) -> ``phi(s)`` (B, features_dim)."""
         return self.network.encoder.frozen_copy()
@@ -349,8 +370,6 @@ def _adam(network: nn.Module, lr: float, eps: float) -> th.optim.Adam:
         return th.optim.Adam(network.parameters(), lr=lr, eps=eps, fused=True)
     except (RuntimeError, TypeError):  # a device or torch build without the fused kernel
         return th.optim.Adam(network.parameters(), lr=lr, eps=eps)
-
-
 
 
 def _as_demo_buffer(buffer: Any, name: str) -> DemonstrationBuffer:
