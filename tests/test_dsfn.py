@@ -124,23 +124,30 @@ def test_time_limit_ends_bootstrap_and_terminals_do_not(terminal: bool, mode: st
     assert max_relative_error(estimate, truth) <= 0.05
 
 
-def test_robust_estimates_stay_in_the_feasible_box_off_support() -> None:
-    # Expert-only data (one action per state); the evaluated policy always takes the other action.
-    expert = np.array([0, 1, 0, 1, 0])
+EXPERT = np.array([0, 1, 0, 1, 0])
+
+
+def expert_only_buffer(n_episodes: int = 30) -> DemonstrationBuffer:
+    """One action per state (the expert's), random starts, 6-step episodes cut by a time limit."""
     rng = np.random.default_rng(0)
     obs, acts, nxt = [], [], []
-    for _ in range(30):
+    for _ in range(n_episodes):
         s = int(rng.integers(N_STATES))
         for _ in range(6):
             obs.append(s)
-            acts.append(expert[s])
-            s = NEXT_STATE[s, expert[s]]
+            acts.append(EXPERT[s])
+            s = NEXT_STATE[s, EXPERT[s]]
             nxt.append(s)
     ends = np.arange(len(obs)) % 6 == 5
-    buffer = DemonstrationBuffer(
+    return DemonstrationBuffer(
         spaces.Discrete(N_STATES), spaces.Discrete(N_ACTIONS), np.array(obs), np.array(acts), np.array(nxt),
         np.zeros(len(obs), dtype=bool), ends, device="cpu",
     )  # fmt: skip
+
+
+def test_robust_estimates_stay_in_the_feasible_box_off_support() -> None:
+    # Expert-only data (one action per state); the evaluated policy always takes the other action.
+    expert, buffer = EXPERT, expert_only_buffer()
     features = onehot_features()
     dsfn = DSFN(buffer, features, gamma=GAMMA, max_steps=1000, patience=100, seed=0, **FAST)
     result = dsfn.evaluate(lambda o: 1 - expert[np.asarray(o)])

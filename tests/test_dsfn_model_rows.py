@@ -6,7 +6,6 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from gymnasium import spaces
 
 from sb3_batchirl import TRIL, BatchIRL, load_demonstrations
 from sb3_batchirl.benchmarks.dsfn_iterates import simulator_model
@@ -16,6 +15,7 @@ from sb3_batchirl.dsfn.model_rows import with_model_rows
 from sb3_batchirl.dsfn.policies import transition_tensors
 from tests.test_batch_irl import TINY
 from tests.test_dsfn import (
+    EXPERT,
     FAST,
     GAMMA,
     N_ACTIONS,
@@ -28,26 +28,11 @@ from tests.test_dsfn import (
     onehot_features,
     table_policy,
 )
-
-EXPERT = np.array([0, 1, 0, 1, 0])
+from tests.test_dsfn import expert_only_buffer as expert_only_data
 
 
 def expert_only_buffer() -> DemonstrationBuffer:
-    """One action per state (the expert's), random starts, episodes cut by a time limit (nothing terminal)."""
-    rng = np.random.default_rng(0)
-    obs, acts, nxt = [], [], []
-    for _ in range(40):
-        s = int(rng.integers(N_STATES))
-        for _ in range(6):
-            obs.append(s)
-            acts.append(EXPERT[s])
-            s = NEXT_STATE[s, EXPERT[s]]
-            nxt.append(s)
-    ends = np.arange(len(obs)) % 6 == 5
-    return DemonstrationBuffer(
-        spaces.Discrete(N_STATES), spaces.Discrete(N_ACTIONS), np.array(obs), np.array(acts), np.array(nxt),
-        np.zeros(len(obs), dtype=bool), ends, device="cpu",
-    )  # fmt: skip
+    return expert_only_data(n_episodes=40)
 
 
 def exact_model(obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
