@@ -144,6 +144,12 @@ def test_behaviour_steps_must_be_a_positive_integer(steps: Any) -> None:
         OfflineDDQN("MlpPolicy", _covering_buffer(), behaviour_steps=steps)
 
 
+@pytest.mark.parametrize(("given", "n", "want"), [(None, 500, 3000), (None, 100_000, 7813), (250, 100_000, 250)])
+def test_default_behaviour_fit_is_3000_steps_or_5_passes(given: Any, n: int, want: int) -> None:
+    model = OfflineDDQN("MlpPolicy", _covering_buffer(), behaviour_steps=given, batch_size=64)
+    assert model.resolved_behaviour_steps(n) == want  # ceil(5 * 100000 / 64) = 7813
+
+
 def test_cql_pushes_down_unseen_actions() -> None:
     plain = OfflineDDQN("MlpPolicy", _expert_buffer(), behaviour="none", **FAST).learn(400)
     cql = OfflineDDQN("MlpPolicy", _expert_buffer(), behaviour="cql", cql_alpha=1.0, **FAST).learn(400)

@@ -70,7 +70,7 @@ default:
     max_grad_norm: 10
     behaviour: bcq             # `bcq`, `cql` or `none`
     bcq_threshold: 0.6
-    behaviour_steps: 3000      # BCQ's behaviour network: fitted once, before any Q update, then frozen
+    behaviour_steps: null      # BCQ's behaviour network, fitted once before any Q update, then frozen: null = max(3000, 5 passes)
     cql_alpha: 1.0
     cpu_threads: 1
     verbose: 0

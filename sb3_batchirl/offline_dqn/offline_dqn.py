@@ -11,6 +11,7 @@ guard against it.
 
 from __future__ import annotations
 
+import math
 import os
 import warnings
 from collections.abc import Callable
@@ -42,6 +43,12 @@ from sb3_batchirl.offline_dqn.policies import DEFAULT_BCQ_THRESHOLD, OfflineQPol
 SelfOfflineDDQN = TypeVar("SelfOfflineDDQN", bound="OfflineDDQN")
 RewardFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 BEHAVIOURS = ("bcq", "cql", "none")
+#: The default BCQ behaviour fit: at least this many minibatches...
+MIN_BEHAVIOUR_STEPS = 3000
+#: ...or this many passes over the training transitions, whichever is more. On 1000 CartPole-v1 trajectories
+#: (350k transitions) 3000 left the mask under-fitted: with 30k steps (5.5 passes) the IRL policy's return on
+#: the two seeds that fell short rose from 354 and 476 to 476 and 500 (README, "Fig. 3 grid").
+BEHAVIOUR_PASSES = 5
 _CHUNK_BYTES = 64 * 2**20  # pre-gathered minibatches of one train() call stay under this
 
 
@@ -70,7 +77,10 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
     :param behaviour_steps: gradient steps (minibatches of ``batch_size``) of the behaviour-cloning fit that BCQ's
         mask comes from, made once, at the first training, before any Q update; the network is then frozen and the
         mask of every transition's next state computed once per ``learn``. Fitting it first rather than jointly
-        with Q (as discrete BCQ does) makes a BCQ update cost what a plain Double-DQN update costs
+        with Q (as discrete BCQ does) makes a BCQ update cost what a plain Double-DQN update costs. None: 3000, or
+        5 passes over the data where those are more (from about 38k transitions on, at batch 64): a fixed 3000
+        left the mask, which picks the action in most states, under-fitted on 1000 CartPole trajectories (see
+        ``BEHAVIOUR_PASSES``)
     :param cql_alpha: weight of the CQL term ``logsumexp_a Q(s, a) - Q(s, a_data)``
     :param validation_buffer: held-out transitions; if given, ``learn`` stops early on their greedy
         action-match error
@@ -108,7 +118,7 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
         max_grad_norm: float | None = 10,
         behaviour: str = "bcq",
         bcq_threshold: float = DEFAULT_BCQ_THRESHOLD,
-        behaviour_steps: int = 3000,
+        behaviour_steps: int | None = None,
         cql_alpha: float = 1.0,
         validation_buffer: DemonstrationBuffer | ReplayBuffer | str | os.PathLike[str] | None = None,
         validation_interval: int = 500,
@@ -126,8 +136,10 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
             raise ValueError(f"behaviour must be one of {BEHAVIOURS}, got {behaviour!r}")
         if not 0.0 <= bcq_threshold <= 1.0:
             raise ValueError(f"bcq_threshold must be in [0, 1], got {bcq_threshold}")
-        if isinstance(behaviour_steps, bool) or not isinstance(behaviour_steps, int) or behaviour_steps < 1:
-            raise ValueError(f"behaviour_steps must be a positive integer, got {behaviour_steps!r}")
+        if behaviour_steps is not None and (
+            isinstance(behaviour_steps, bool) or not isinstance(behaviour_steps, int) or behaviour_steps < 1
+        ):
+            raise ValueError(f"behaviour_steps must be a positive integer or None, got {behaviour_steps!r}")
         if isinstance(env, str):
             env = maybe_make_env(env, verbose)
         if env is not None:  # checked before SB3 sees the env: it would only assert
@@ -185,12 +197,18 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
             if not bool(self.policy.behaviour_fitted):
                 lr = float(self.lr_schedule(1.0))
                 self.behaviour_loss = self.policy.fit_behaviour(
-                    obs, actions, self.behaviour_steps, self.batch_size, lr, self._generator
+                    obs, actions, self.resolved_behaviour_steps(len(obs)), self.batch_size, lr, self._generator
                 )
             with th.no_grad():
                 self.policy.set_training_mode(False)
                 masks = [self.policy.allowed_actions(chunk) for chunk in next_obs.split(65536)]
         return th.cat([m for m in masks if m is not None])
+
+    def resolved_behaviour_steps(self, n_transitions: int) -> int:
+        """``behaviour_steps``, or where None the default for ``n_transitions`` training transitions."""
+        if self.behaviour_steps is not None:
+            return int(self.behaviour_steps)
+        return max(MIN_BEHAVIOUR_STEPS, math.ceil(BEHAVIOUR_PASSES * n_transitions / self.batch_size))
 
     # ----- model --------------------------------------------------------------------------------
     def _setup_model(self) -> None:
