@@ -103,7 +103,7 @@ def test_batchirl_takes_the_tril_model_by_name_and_saves_it_by_name(tmp_path) ->
 def test_an_unknown_transition_model_name_is_refused() -> None:
     demos = load_demonstrations("MountainCar-v0", n_trajectories=2, seed=0)
     kwargs = {**TINY, "estimator_kwargs": {**TINY["estimator_kwargs"], "transition_model": "sim"}}
-    with pytest.raises(ValueError, match='transition_model must be "tril"'):
+    with pytest.raises(ValueError, match='BatchIRL takes transition_model="tril"'):
         BatchIRL("MlpPolicy", demos, seed=0, device="cpu", **kwargs).learn()
 
 

@@ -125,13 +125,12 @@ def make_estimator(
         if isinstance(kwargs.get("activation_fn"), str):  # configs and saved models keep names, never classes
             kwargs = {**kwargs, "activation_fn": resolve_activation(kwargs["activation_fn"])}
         model = kwargs.get("transition_model")
-        if model == "tril":  # configs and saved models name the model; the callable is rebuilt from TRIL
-            if tril is None:
-                raise ValueError('transition_model="tril" needs the TRIL warm start (features="tril" runs it)')
+        if model is not None and (model != "tril" or tril is None):
+            # A name, not a callable: configs and model files hold data only, and the callable is rebuilt from TRIL
+            raise ValueError(f'BatchIRL takes transition_model="tril" (TRIL\'s transition channel) or None, got '
+                             f"{model!r}; pass a callable model to DSFN itself")  # fmt: skip
+        if model == "tril":
             kwargs = {**kwargs, "transition_model": tril.transition_model()}
-        elif model is not None and not callable(model):
-            raise ValueError(f'transition_model must be "tril", a callable (obs, actions) -> next obs or None, '
-                             f"got {model!r}")  # fmt: skip
         if kwargs.get("mode", "robust") == "robust" and kwargs.get("transition_model") is None:
             # None (a config's "null") means "the default", here BatchIRL's, not DSFN's; with a model the rows
             # it adds value the untaken actions, and the one-deviation prior would pull against them
