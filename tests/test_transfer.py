@@ -165,6 +165,12 @@ def test_quick_run_end_to_end_and_resume(tmp_path, capsys) -> None:
     transfer.main(argv)  # resumes: nothing left to do
     assert "0 to do" in capsys.readouterr().out
     assert len(results.read_rows(out / "runs.csv")) == len(rows)
+    (out / "table.md").unlink()
+    transfer.main(["--report-only", "--envs", "MountainCar-v0", "--out", str(out)])  # runs nothing, tabulates all
+    assert len(results.read_rows(out / "runs.csv")) == len(rows)
+    assert len(list((out / "models").glob("*.zip"))) == 1
+    table = (out / "table.md").read_text()
+    assert "| sb3_batchirl/CartPoleLongPole-v1 | learned | ppo | state_only+shaped | 10 | 1 |" in table
 
 
 def test_an_unreadable_cached_model_is_trained_again(tmp_path) -> None:

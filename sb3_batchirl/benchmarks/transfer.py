@@ -347,6 +347,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--retry-failed", action="store_true", help="redo runs recorded with an error")
     parser.add_argument("--report-all", action="store_true", help="tabulate every run in OUT/runs.csv, not only these")
+    parser.add_argument("--report-only", action="store_true", help="run nothing: tabulate every run in OUT/runs.csv")
     parser.add_argument("--out", help="output folder (default results/transfer, results/transfer_quick)")
     return parser
 
@@ -378,8 +379,9 @@ def main(argv: list[str] | None = None) -> None:
     out, csv_path = Path(st["out"]), Path(st["out"]) / "runs.csv"
     jobs = build_jobs(st["envs"], st["n_demos"], st["seeds"], st["agents"], st["reward_modes"], st["targets"],
                       st["timesteps_scale"], st["irl"], st["episodes"])  # fmt: skip
-    todo = results.pending_jobs(jobs, results.read_rows(csv_path), args.retry_failed)
-    print(f"{len(jobs)} runs, {len(jobs) - len(todo)} already in {csv_path}, {len(todo)} to do", flush=True)
+    todo = [] if args.report_only else results.pending_jobs(jobs, results.read_rows(csv_path), args.retry_failed)
+    if not args.report_only:
+        print(f"{len(jobs)} runs, {len(jobs) - len(todo)} already in {csv_path}, {len(todo)} to do", flush=True)
     specs = sorted({(j.env_id, j.n_demos, j.seed) for j in todo if j.condition != "true"})
     irl_specs = [(e, n, s, st["irl"], str(irl_path(out, e, n, s, st["irl"]))) for e, n, s in specs]
     log_irl = lambda spec, msg: print(f"BatchIRL {spec[0]} |D_e|={spec[1]} seed {spec[2]}: {msg}", flush=True)  # noqa: E731
@@ -393,7 +395,8 @@ def main(argv: list[str] | None = None) -> None:
     results.execute(functools.partial(run_job, out=str(out)), todo, args.workers, on_row)
     wanted = {job.key for job in jobs}
     latest = {results.row_key(r): r for r in results.read_rows(csv_path)}  # of repeated runs, the last
-    print(results.write_reports(out, [row for key, row in latest.items() if args.report_all or key in wanted], st))
+    every = args.report_all or args.report_only
+    print(results.write_reports(out, [row for key, row in latest.items() if every or key in wanted], st))
     print(f"wrote {csv_path}, {out / 'table.md'}, {out / 'summary.json'} and {out / 'transfer.png'}")
 
 

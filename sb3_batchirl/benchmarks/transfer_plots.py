@@ -150,11 +150,15 @@ def plot(summary: Sequence[dict[str, Any]], path: str | Path) -> Path:
     targets = sorted({e["target"] for e in summary})
     agents = sorted({e["agent"] for e in summary if e["condition"] != "copied"})
     colours = {a: colormaps["tab10"](i) for i, a in enumerate(agents)}
-    fig = Figure(figsize=(5.2 * max(len(targets), 1), 4.2), layout="constrained")
-    axes = fig.subplots(1, max(len(targets), 1), squeeze=False)[0]
+    cols = min(max(len(targets), 1), 3)  # originals sort before the sb3_batchirl/ variants: one row each
+    rows = math.ceil(max(len(targets), 1) / cols)
+    fig = Figure(figsize=(5.2 * cols, 4.2 * rows), layout="constrained")
+    axes = fig.subplots(rows, cols, squeeze=False).ravel()
     for ax, target in zip(axes, targets):
         _panel(ax, [e for e in summary if e["target"] == target], colours)
         ax.set_title(target)
+    for ax in axes[len(targets):]:
+        ax.set_visible(False)
     if targets:
         axes[0].legend(fontsize="x-small")
     path = Path(path)
