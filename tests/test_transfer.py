@@ -180,3 +180,18 @@ def test_an_unreadable_cached_model_is_trained_again(tmp_path) -> None:
     path.write_bytes(b"not a model file")  # e.g. written before the networks' layout changed
     assert transfer.train_irl(("CartPole-v1", 2, 0, irl, str(path))).startswith("cache unreadable")
     assert transfer.train_irl(("CartPole-v1", 2, 0, irl, str(path))) == "cached"
+
+
+def test_summary_counts_the_seeds_where_the_random_policy_gets_more_reward() -> None:
+    base = {"target": "T", "condition": "learned", "agent": "ppo", "reward_mode": "m", "n_demos": "10", "status": "ok",
+            "score": "0.5", "return_mean": "1.0", "seconds": "1"}  # fmt: skip
+    rows = [dict(base, seed=str(s), reward_demo=str(d), reward_random=str(r))
+            for s, (d, r) in enumerate([(1.0, 2.0), (3.0, 1.0), (0.0, 0.5)])]  # fmt: skip
+    rows.append(dict(base, condition="true", reward_mode="true", n_demos="0", seed="0", reward_demo="",
+                     reward_random=""))
+    learned, true = results.summarise(rows)
+    assert learned["ranked_wrong"] == 2 and learned["ranked"] == 3
+    assert learned["reward_demo"] == pytest.approx(4 / 3) and learned["reward_random"] == pytest.approx(3.5 / 3)
+    assert "ranked" not in true
+    table = results.markdown_table([learned, true])
+    assert "| 1.33 / 1.17 (2/3) |" in table and "| 1.0 ± 0.0 |  |" in table

@@ -87,6 +87,18 @@ def _mean_se(values: Sequence[float]) -> tuple[float, float]:
     return float(arr.mean()), float(arr.std(ddof=1) / math.sqrt(len(arr))) if len(arr) > 1 else 0.0
 
 
+def _ranking(group: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    # The learned reward's mean on the demonstrations and on a random policy's steps: when the random policy, where
+    # online training starts, gets more, R_w points the agent the wrong way from the outset.
+    present = [r for r in group if all(str(r.get(k, "")) not in ("", "None") for k in ("reward_demo", "reward_random"))]
+    pairs = [(float(r["reward_demo"]), float(r["reward_random"])) for r in present]
+    if not pairs:
+        return {}
+    demo, rand = np.asarray(pairs).mean(axis=0)
+    return {"reward_demo": float(demo), "reward_random": float(rand), "ranked_wrong": sum(r > d for d, r in pairs),
+            "ranked": len(pairs)}  # fmt: skip
+
+
 def summarise(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
     """Mean ± s.e. over seeds of the score and the return, per (target, condition, agent, mode, |D_e|)."""
     groups: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
@@ -99,6 +111,7 @@ def summarise(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
         entry["score"], entry["score_se"] = _mean_se([float(r["score"]) for r in group])
         entry["return"], entry["return_se"] = _mean_se([float(r["return_mean"]) for r in group])
         entry["seconds"] = float(np.mean([float(r["seconds"]) for r in group]))
+        entry.update(_ranking(group))
         out.append(entry)
     return out
 
@@ -107,13 +120,17 @@ def markdown_table(summary: Sequence[dict[str, Any]]) -> str:
     """One line per (target, condition, agent, mode, |D_e|)."""
     lines = ["Normalised TRUE return (R - R_random) / (R_expert - R_random), references of the original task's "
              "bundled data (variants too); mean ± s.e. over seeds.", "",
-             "| target env | condition | agent | reward mode | demos | seeds | score | return | seconds |",
-             "|---|---|---|---|---:|---:|---:|---:|---:|"]  # fmt: skip
+             "R_w demo / random: the learned reward's mean on the demonstrations and on a random policy's steps "
+             "(in brackets, the seeds where the random policy gets more).", "",
+             "| target env | condition | agent | reward mode | demos | seeds | score | return | R_w demo / random "
+             "| seconds |", "|---|---|---|---|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
     for e in summary:
         demos = "-" if e["condition"] == "true" else str(e["n_demos"])
+        ranking = (f"{e['reward_demo']:.2f} / {e['reward_random']:.2f} ({e['ranked_wrong']}/{e['ranked']})"
+                   if "ranked" in e else "")  # fmt: skip
         lines.append(f"| {e['target']} | {e['condition']} | {e['agent']} | {e['reward_mode']} | {demos} | {e['seeds']} "
                      f"| {e['score']:.3f} ± {e['score_se']:.3f} | {e['return']:.1f} ± {e['return_se']:.1f} "
-                     f"| {e['seconds']:.0f} |")  # fmt: skip
+                     f"| {ranking} | {e['seconds']:.0f} |")  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
