@@ -134,11 +134,10 @@ def markdown_table(summary: Sequence[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _panel(ax: Any, entries: list[dict[str, Any]], colours: dict[str, Any]) -> None:
+def _panel(ax: Any, entries: list[dict[str, Any]], colours: dict[str, Any], modes: list[str]) -> None:
     learned = [e for e in entries if e["condition"] == "learned"]
     sizes = sorted({e["n_demos"] for e in entries if e["condition"] != "true"})
     bars = sorted({(e["agent"], e["reward_mode"]) for e in learned})
-    modes = sorted({mode for _, mode in bars})  # one shade per mode, one colour per agent
     width = 0.8 / max(len(bars), 1)
     for j, bar in enumerate(bars):
         points = {e["n_demos"]: e for e in learned if (e["agent"], e["reward_mode"]) == bar}
@@ -167,17 +166,22 @@ def plot(summary: Sequence[dict[str, Any]], path: str | Path) -> Path:
     targets = sorted({e["target"] for e in summary})
     agents = sorted({e["agent"] for e in summary if e["condition"] != "copied"})
     colours = {a: colormaps["tab10"](i) for i, a in enumerate(agents)}
+    modes = sorted({e["reward_mode"] for e in summary if e["condition"] == "learned"})  # a shade each, in every panel
     cols = min(max(len(targets), 1), 3)  # originals sort before the sb3_batchirl/ variants: one row each
     rows = math.ceil(max(len(targets), 1) / cols)
     fig = Figure(figsize=(5.2 * cols, 4.2 * rows), layout="constrained")
     axes = fig.subplots(rows, cols, squeeze=False).ravel()
     for ax, target in zip(axes, targets):
-        _panel(ax, [e for e in summary if e["target"] == target], colours)
+        _panel(ax, [e for e in summary if e["target"] == target], colours, modes)
         ax.set_title(target)
     for ax in axes[len(targets):]:
         ax.set_visible(False)
-    if targets:
-        axes[0].legend(fontsize="x-small")
+    legend: dict[str, Any] = {}  # panels differ in their bars (modes run on one task only): one legend for all
+    for ax in axes[: len(targets)]:
+        for handle, label in zip(*ax.get_legend_handles_labels()):
+            legend.setdefault(label, handle)
+    if legend:
+        fig.legend(list(legend.values()), list(legend), loc="outside right upper", fontsize="x-small")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
