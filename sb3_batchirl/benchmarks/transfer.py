@@ -376,6 +376,7 @@ def main(argv: list[str] | None = None) -> None:
         st = settings_from(args)
     except (ValueError, ConfigError) as err:
         raise SystemExit(f"error: {err}") from err
+    st["report_only"] = args.report_only  # its summary's other settings are defaults, not what made the rows
     out, csv_path = Path(st["out"]), Path(st["out"]) / "runs.csv"
     jobs = build_jobs(st["envs"], st["n_demos"], st["seeds"], st["agents"], st["reward_modes"], st["targets"],
                       st["timesteps_scale"], st["irl"], st["episodes"])  # fmt: skip
