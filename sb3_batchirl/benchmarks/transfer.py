@@ -380,8 +380,9 @@ def main(argv: list[str] | None = None) -> None:
     out, csv_path = Path(st["out"]), Path(st["out"]) / "runs.csv"
     jobs = build_jobs(st["envs"], st["n_demos"], st["seeds"], st["agents"], st["reward_modes"], st["targets"],
                       st["timesteps_scale"], st["irl"], st["episodes"])  # fmt: skip
-    todo = [] if args.report_only else results.pending_jobs(jobs, results.read_rows(csv_path), args.retry_failed)
+    todo = []
     if not args.report_only:
+        todo = results.pending_jobs(jobs, results.read_rows(csv_path), args.retry_failed)
         print(f"{len(jobs)} runs, {len(jobs) - len(todo)} already in {csv_path}, {len(todo)} to do", flush=True)
     specs = sorted({(j.env_id, j.n_demos, j.seed) for j in todo if j.condition != "true"})
     irl_specs = [(e, n, s, st["irl"], str(irl_path(out, e, n, s, st["irl"]))) for e, n, s in specs]
