@@ -154,8 +154,9 @@ def collect(args: argparse.Namespace) -> Path:
     from sb3_batchirl.experts import load_expert
 
     policy = load_expert(args.env) if args.model is None else load_policy(args.model, args.env)
-    buffer = collect_demonstrations(policy, args.env, args.n_trajectories, deterministic=args.deterministic,
-                                    seed=args.seed)  # fmt: skip
+    buffer = collect_demonstrations(
+        policy, args.env, args.n_trajectories, deterministic=args.deterministic, seed=args.seed
+    )
     if args.random_episodes > 0:
         buffer.random_return = random_return(args.env, n_episodes=args.random_episodes, seed=args.seed)
     buffer.metadata.update({"source": args.model or "bundled expert", "collection_seed": args.seed})
@@ -163,8 +164,10 @@ def collect(args: argparse.Namespace) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     buffer.save(out)
     if args.verbose >= 1:
-        print(f"wrote {buffer.n_trajectories} trajectories ({buffer.n_transitions} steps, mean return "
-              f"{np.mean(buffer.trajectory_returns()):.1f}) to {out}")  # fmt: skip
+        print(
+            f"wrote {buffer.n_trajectories} trajectories ({buffer.n_transitions} steps, mean return "
+            f"{np.mean(buffer.trajectory_returns()):.1f}) to {out}"
+        )
     return out
 
 
@@ -177,8 +180,12 @@ def _run_parser(prog: str, description: str, n_episodes: int, render: bool) -> a
     parser.add_argument("--n-episodes", type=int, default=n_episodes, help="episodes to run")
     parser.add_argument("--render", action=argparse.BooleanOptionalAction, default=render, help="human rendering")
     parser.add_argument("--record", action="store_true", help="save videos to <run>/videos (needs moviepy)")
-    parser.add_argument("--deterministic", action=argparse.BooleanOptionalAction, default=True,
-                        help="greedy actions (default; --no-deterministic samples)")  # fmt: skip
+    parser.add_argument(
+        "--deterministic",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="greedy actions (default; --no-deterministic samples)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the first reset")
     parser.add_argument("--env-kwargs", nargs="+", default=None, metavar="KEY:VALUE", help="env keyword arguments")
     parser.add_argument("--device", default="cpu", help="torch device")

@@ -101,9 +101,13 @@ def _choices() -> dict[str, tuple[str, ...]]:
     from sb3_batchirl.offline_dqn.offline_dqn import BEHAVIOURS
 
     return {
-        "policy": tuple(BatchIRL.policy_aliases), "weight_method": WEIGHT_METHODS, "estimator": ESTIMATORS,
-        "features": FEATURES, "estimator_kwargs.mode": tuple(MODES), "solver_kwargs.behaviour": BEHAVIOURS,
-    }  # fmt: skip
+        "policy": tuple(BatchIRL.policy_aliases),
+        "weight_method": WEIGHT_METHODS,
+        "estimator": ESTIMATORS,
+        "features": FEATURES,
+        "estimator_kwargs.mode": tuple(MODES),
+        "solver_kwargs.behaviour": BEHAVIOURS,
+    }
 
 
 def _accepts_only_int(hint: Any) -> bool:
@@ -244,8 +248,10 @@ def validate_config(hp: Mapping[str, Any], where: str = "config") -> dict[str, A
         if key not in known and key not in banned:
             raise ConfigError(f"{where}: unknown key {key!r}; allowed keys: {known}")
         if key.endswith("_kwargs") and isinstance(value, str):
-            raise ConfigError(f"{where}: {key} must be a mapping, got the string {value!r} "
-                              "(strings are never evaluated: write a YAML mapping)")  # fmt: skip
+            raise ConfigError(
+                f"{where}: {key} must be a mapping, got the string {value!r} "
+                "(strings are never evaluated: write a YAML mapping)"
+            )
     _check_keys(BatchIRL, top, where, banned)
     _check_nested(top, where)
     _check_names(top, where)
@@ -267,8 +273,10 @@ def load_config(
     data = read_yaml(path)
     known = sorted(str(k) for k in data if k != "default")
     if env_id not in data:
-        raise ConfigError(f"{path}: unknown env id {env_id!r}; known env ids: {known} "
-                          f"(add an entry `{env_id}: {{}}` to use the defaults)")  # fmt: skip
+        raise ConfigError(
+            f"{path}: unknown env id {env_id!r}; known env ids: {known} "
+            f"(add an entry `{env_id}: {{}}` to use the defaults)"
+        )
     entries = {name: data.get(name) or {} for name in ("default", env_id)}
     for name, entry in entries.items():
         if not isinstance(entry, Mapping):

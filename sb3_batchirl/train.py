@@ -113,8 +113,9 @@ def resolve_demos(demos: str, env_id: str) -> str | DemonstrationBuffer:
 
     if demos == "bundled":
         if env_id not in BUNDLED_ENVS:
-            raise SystemExit(f"no bundled demonstrations for {env_id!r} (bundled: {list(BUNDLED_ENVS)}); "
-                             "pass --demos FILE.npz")  # fmt: skip
+            raise SystemExit(
+                f"no bundled demonstrations for {env_id!r} (bundled: {list(BUNDLED_ENVS)}); pass --demos FILE.npz"
+            )
         return env_id
     if not Path(demos).is_file():
         raise SystemExit(f"--demos {demos!r}: no such file (use 'bundled' or a .npz from `collect`)")
@@ -155,8 +156,9 @@ def run(args: argparse.Namespace) -> Path:
         args.seed = int(np.random.randint(2**31 - 1))
     demos = resolve_demos(args.demos, args.env)
     try:  # bad values the signature check cannot see (too many trajectories, ...) end here, before any file
-        model = BatchIRL(policy, demos, seed=args.seed, device=args.device, verbose=args.verbose,
-                         tensorboard_log=tb, **kwargs)  # fmt: skip
+        model = BatchIRL(
+            policy, demos, seed=args.seed, device=args.device, verbose=args.verbose, tensorboard_log=tb, **kwargs
+        )
     except (ValueError, FileNotFoundError) as err:
         raise SystemExit(f"cannot build BatchIRL: {err}") from None
     if args.resume:
@@ -169,8 +171,12 @@ def run(args: argparse.Namespace) -> Path:
     checkpoint = run_dir / CHECKPOINT
     # A run killed before its first checkpoint (during TRIL) has nothing to resume: it starts again.
     resume_from = checkpoint if args.resume and checkpoint.is_file() else None
-    model.learn(total_timesteps=n_timesteps, progress_bar=args.progress, checkpoint_path=str(checkpoint),
-                resume_from=None if resume_from is None else str(resume_from))  # fmt: skip
+    model.learn(
+        total_timesteps=n_timesteps,
+        progress_bar=args.progress,
+        checkpoint_path=str(checkpoint),
+        resume_from=None if resume_from is None else str(resume_from),
+    )
     with activation_names(model):
         model.save(run_dir / f"{args.env}.zip")
     write_history(model, run_dir / "history.csv")
@@ -206,8 +212,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-f", "--log-folder", default="logs", help="log folder")
     parser.add_argument("--eval-episodes", type=int, default=0, help="evaluate on the simulator after training")
     parser.add_argument("-tb", "--tensorboard-log", default="", help="tensorboard log dir")
-    parser.add_argument("-params", "--hyperparams", dest="params", nargs="+", default=None, metavar="KEY:VALUE",
-                        help="override hyperparameters (nested: tril_kwargs.max_steps:1000)")  # fmt: skip
+    parser.add_argument(
+        "-params",
+        "--hyperparams",
+        dest="params",
+        nargs="+",
+        default=None,
+        metavar="KEY:VALUE",
+        help="override hyperparameters (nested: tril_kwargs.max_steps:1000)",
+    )
     parser.add_argument("--env-kwargs", nargs="+", default=None, metavar="KEY:VALUE", help="for the eval env")
     parser.add_argument("--verbose", type=int, default=1, help="0 quiet, 1 one line per IRL iteration")
     parser.add_argument("--device", default="auto", help="torch device (cpu, cuda, auto)")

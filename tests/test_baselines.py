@@ -33,10 +33,14 @@ def _tabular_buffer(terminal: tuple = (), skip: tuple = (), repeat: int = 1) -> 
     two-step trajectory, the other pairs one-step trajectories; ``terminal`` pairs end theirs terminally."""
     pieces = [[(1, 1), (2, 0)]] + [[p] for p in [(0, 0), (0, 1), (1, 0), (2, 1)] if p not in skip]
     trajs = [
-        Trajectory(obs=np.array([s for s, _ in piece] + [NEXT[piece[-1]]]), acts=np.array([a for _, a in piece]),
-                   terminal=piece[-1] in terminal)
-        for _ in range(repeat) for piece in pieces
-    ]  # fmt: skip
+        Trajectory(
+            obs=np.array([s for s, _ in piece] + [NEXT[piece[-1]]]),
+            acts=np.array([a for _, a in piece]),
+            terminal=piece[-1] in terminal,
+        )
+        for _ in range(repeat)
+        for piece in pieces
+    ]
     return DemonstrationBuffer.from_trajectories(trajs, spaces.Discrete(3), spaces.Discrete(2))
 
 
@@ -110,8 +114,9 @@ def test_lstd_mu_on_the_data_policy_matches_monte_carlo() -> None:
     # After the cut at s' = 3 the expert's action (right) is read off the data, so the sum goes on past it.
     cut = LSTDMu(_chain_buffer(), fm, GAMMA, reg=1e-9, max_condition=1e12)
     cut.evaluate("data")
-    np.testing.assert_allclose(cut.mu_sa(np.array([2]), np.array([1]))[0], est.mu_sa(np.array([2]), np.array([1]))[0],
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        cut.mu_sa(np.array([2]), np.array([1]))[0], est.mu_sa(np.array([2]), np.array([1]))[0], atol=1e-6
+    )
     probs = DataPolicy(buffer).action_probabilities(np.array([0, 3]))
     np.testing.assert_array_equal(probs, [[0.0, 1.0], [0.0, 1.0]])
 
@@ -143,15 +148,21 @@ def test_scirl_learns_the_chain_expert(estimator: str, other: str) -> None:
 
 def test_scirl_estimators_agree_on_terminating_data() -> None:
     buffer = _chain_buffer(with_cut=False)
-    mus = [SCIRL(buffer, _onehot_sa(5), gamma=GAMMA, mu_estimator=e, reg=1e-9).learn().mu_all(np.arange(4))
-           for e in ("lstd", "mc")]
+    mus = [
+        SCIRL(buffer, _onehot_sa(5), gamma=GAMMA, mu_estimator=e, reg=1e-9).learn().mu_all(np.arange(4))
+        for e in ("lstd", "mc")
+    ]
     np.testing.assert_allclose(mus[0][:, 1], mus[1][:, 1], atol=1e-6)
 
 
 def _box_buffer(obs_dim: int, seed: int = 0) -> DemonstrationBuffer:
     rng = np.random.default_rng(seed)
-    trajs = [Trajectory(obs=rng.normal(size=(6, obs_dim)).astype(np.float32) * 2, acts=rng.integers(0, 2, 5),
-                        terminal=k == 0) for k in range(3)]
+    trajs = [
+        Trajectory(
+            obs=rng.normal(size=(6, obs_dim)).astype(np.float32) * 2, acts=rng.integers(0, 2, 5), terminal=k == 0
+        )
+        for k in range(3)
+    ]
     space = spaces.Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float32)
     return DemonstrationBuffer.from_trajectories(trajs, space, spaces.Discrete(2))
 

@@ -90,8 +90,9 @@ def test_save_load_round_trip(model: BatchIRL, tmp_path: Path) -> None:
         "obs = np.load(sys.argv[1]); print(''.join(map(str, m.predict(obs)[0])))"
     )
     np.save(tmp_path / "obs.npy", obs)
-    out = subprocess.run([sys.executable, "-c", code, str(tmp_path / "obs.npy")], capture_output=True, text=True,
-                         check=True)  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(tmp_path / "obs.npy")], capture_output=True, text=True, check=True
+    )
     assert out.stdout.strip() == "".join(map(str, model.predict(obs)[0]))
 
 
@@ -154,5 +155,12 @@ def test_nan_stops_with_component_and_iteration(demos: DemonstrationBuffer, monk
 def test_continuous_action_buffer_refused() -> None:
     obs_space = spaces.Box(-1, 1, (2,), np.float32)
     with pytest.raises(ValueError, match="Discrete"):
-        DemonstrationBuffer(obs_space, spaces.Box(-1, 1, (1,)), np.zeros((2, 2), np.float32), np.zeros(2, int),
-                            np.zeros((2, 2), np.float32), np.array([0, 1]), np.zeros(2))  # fmt: skip
+        DemonstrationBuffer(
+            obs_space,
+            spaces.Box(-1, 1, (1,)),
+            np.zeros((2, 2), np.float32),
+            np.zeros(2, int),
+            np.zeros((2, 2), np.float32),
+            np.array([0, 1]),
+            np.zeros(2),
+        )

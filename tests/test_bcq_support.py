@@ -20,8 +20,21 @@ def test_threshold_ends_are_exact(threshold: float) -> None:
 
 def test_main_writes_one_row_per_run(tmp_path: Path) -> None:
     out = tmp_path / "bcq.json"
-    rows = bcq_support.main(["--envs", "MountainCar-v0", "--n-trajectories", "1", "--thresholds", "0.5",
-                             "--seeds", "0", "1", "--out", str(out)])  # fmt: skip
+    rows = bcq_support.main(
+        [
+            "--envs",
+            "MountainCar-v0",
+            "--n-trajectories",
+            "1",
+            "--thresholds",
+            "0.5",
+            "--seeds",
+            "0",
+            "1",
+            "--out",
+            str(out),
+        ]
+    )
     assert len(rows) == 2 and json.loads(out.read_text())["rows"] == rows
     assert all(0.0 <= r["one_action"] <= 1.0 and 1.0 <= r["mean_kept"] <= 3.0 for r in rows)
     assert all(r["states"] > 0 for r in rows)

@@ -65,8 +65,14 @@ def test_from_replay_buffer_recovers_episodes(trajectories: list[Trajectory]) ->
         for t in range(len(traj)):
             last = t == len(traj) - 1
             info = {"TimeLimit.truncated": last and not traj.terminal}
-            rb.add(traj.obs[t], traj.obs[t + 1], np.array([traj.acts[t]]), np.array([traj.rewards[t]]),
-                   np.array([last]), [info])
+            rb.add(
+                traj.obs[t],
+                traj.obs[t + 1],
+                np.array([traj.acts[t]]),
+                np.array([traj.rewards[t]]),
+                np.array([last]),
+                [info],
+            )
     buf = DemonstrationBuffer.from_replay_buffer(rb)
     np.testing.assert_array_equal(buf.traj_terminated, [t.terminal for t in trajectories])
     np.testing.assert_array_equal(buf.flat()["rewards"], np.concatenate([t.rewards for t in trajectories]))
@@ -77,8 +83,14 @@ def test_from_replay_buffer_wrapped_around(trajectories: list[Trajectory]) -> No
     for traj in trajectories:  # 20 transitions into 10 slots: the last two trajectories survive
         for t in range(len(traj)):
             last = t == len(traj) - 1
-            rb.add(traj.obs[t], traj.obs[t + 1], np.array([traj.acts[t]]), np.array([0.0]), np.array([last]),
-                   [{"TimeLimit.truncated": last and not traj.terminal}])
+            rb.add(
+                traj.obs[t],
+                traj.obs[t + 1],
+                np.array([traj.acts[t]]),
+                np.array([0.0]),
+                np.array([last]),
+                [{"TimeLimit.truncated": last and not traj.terminal}],
+            )
     buf = DemonstrationBuffer.from_replay_buffer(rb)
     np.testing.assert_array_equal(buf.flat()["observations"][0], trajectories[2].obs[0])
     assert buf.n_trajectories == 2
@@ -143,12 +155,21 @@ def test_minari_style_episodes(trajectories: list[Trajectory]) -> None:
         term = np.zeros(len(t), dtype=bool)
         trunc = np.zeros(len(t), dtype=bool)
         (term if t.terminal else trunc)[-1] = True
-        episodes.append(SimpleNamespace(id=k, observations=t.obs, actions=t.acts, rewards=t.rewards,
-                                        terminations=term, truncations=trunc))
+        episodes.append(
+            SimpleNamespace(
+                id=k, observations=t.obs, actions=t.acts, rewards=t.rewards, terminations=term, truncations=trunc
+            )
+        )
     buf = from_minari(episodes, observation_space=BOX, action_space=ACTS)
     np.testing.assert_array_equal(buf.traj_terminated, [t.terminal for t in trajectories])
-    bad = SimpleNamespace(id=9, observations=trajectories[0].obs, actions=trajectories[0].acts, rewards=None,
-                          terminations=np.zeros(5, bool), truncations=np.zeros(5, bool))
+    bad = SimpleNamespace(
+        id=9,
+        observations=trajectories[0].obs,
+        actions=trajectories[0].acts,
+        rewards=None,
+        terminations=np.zeros(5, bool),
+        truncations=np.zeros(5, bool),
+    )
     with pytest.raises(ValueError, match="no end marker"):
         from_minari([bad], observation_space=BOX, action_space=ACTS)
 
@@ -158,8 +179,9 @@ def test_imitation_style_trajectories(trajectories: list[Trajectory]) -> None:
 
     from sb3_batchirl.data import from_imitation
 
-    objs = [SimpleNamespace(obs=t.obs, acts=t.acts, infos=None, terminal=t.terminal, rews=t.rewards)
-            for t in trajectories]
+    objs = [
+        SimpleNamespace(obs=t.obs, acts=t.acts, infos=None, terminal=t.terminal, rews=t.rewards) for t in trajectories
+    ]
     buf = from_imitation(objs, BOX, ACTS)
     assert buf.has_rewards and buf.n_trajectories == 4
     with pytest.raises(ValueError, match="attribute 'acts'"):
@@ -170,8 +192,10 @@ def test_real_imitation_types_when_installed(trajectories: list[Trajectory]) -> 
     types = pytest.importorskip("imitation.data.types")
     from sb3_batchirl.data import from_imitation
 
-    objs = [types.TrajectoryWithRew(obs=t.obs, acts=t.acts, infos=None, terminal=t.terminal, rews=t.rewards)
-            for t in trajectories]
+    objs = [
+        types.TrajectoryWithRew(obs=t.obs, acts=t.acts, infos=None, terminal=t.terminal, rews=t.rewards)
+        for t in trajectories
+    ]
     assert from_imitation(objs, BOX, ACTS).n_transitions == 20
 
 
@@ -185,16 +209,21 @@ def test_real_minari_dataset_when_installed(tmp_path: Path, monkeypatch: pytest.
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
     rng = np.random.default_rng(0)
     episodes = [
-        EpisodeBuffer(id=k, observations=rng.uniform(-0.05, 0.05, (6, 4)).astype(np.float32),
-                      actions=rng.integers(0, 2, 5), rewards=np.ones(5),
-                      terminations=np.array([0, 0, 0, 0, k == 0], bool),
-                      truncations=np.array([0, 0, 0, 0, k == 1], bool),
-                      infos={})
+        EpisodeBuffer(
+            id=k,
+            observations=rng.uniform(-0.05, 0.05, (6, 4)).astype(np.float32),
+            actions=rng.integers(0, 2, 5),
+            rewards=np.ones(5),
+            terminations=np.array([0, 0, 0, 0, k == 0], bool),
+            truncations=np.array([0, 0, 0, 0, k == 1], bool),
+            infos={},
+        )
         for k in range(2)
     ]
     with pytest.warns(UserWarning):  # minari warns that no eval_env was given
-        dataset = minari.create_dataset_from_buffers("cartpole/test-v0", buffer=episodes, env=gym.make("CartPole-v1"),
-                                                     algorithm_name="random")
+        dataset = minari.create_dataset_from_buffers(
+            "cartpole/test-v0", buffer=episodes, env=gym.make("CartPole-v1"), algorithm_name="random"
+        )
     buf = from_minari(dataset)
     assert buf.n_trajectories == 2 and buf.env_id == "CartPole-v1"
     np.testing.assert_array_equal(buf.traj_terminated, [True, False])

@@ -24,15 +24,22 @@ from sb3_batchirl.configs import load_config, parse_params
 
 ROOT = Path(__file__).resolve().parent.parent
 ENV = "MountainCar-v0"  # small bundled data: the fastest env to learn from
-TINY = ["n_timesteps:1", "solver_steps:20", "tril_kwargs.max_steps:50", "tril_kwargs.eval_interval:25",
-        "estimator_kwargs.max_steps:50", "estimator_kwargs.eval_interval:25"]  # fmt: skip
+TINY = [
+    "n_timesteps:1",
+    "solver_steps:20",
+    "tril_kwargs.max_steps:50",
+    "tril_kwargs.eval_interval:25",
+    "estimator_kwargs.max_steps:50",
+    "estimator_kwargs.eval_interval:25",
+]
 TRAIN_ARGS = ["--env", ENV, "--n-trajectories", "3", "--seed", "0", "--device", "cpu", "-params", *TINY]
 
 
 def _run(args: list[str], cwd: Path, module: str = "sb3_batchirl") -> subprocess.CompletedProcess[str]:
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
-    result = subprocess.run([sys.executable, "-m", module, *args], cwd=cwd, env=env, capture_output=True,
-                            text=True, timeout=300)  # fmt: skip
+    result = subprocess.run(
+        [sys.executable, "-m", module, *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=300
+    )
     assert result.returncode == 0, f"{args} failed:\n{result.stdout}\n{result.stderr}"
     return result
 
@@ -89,13 +96,30 @@ def test_evaluate_and_enjoy_the_latest_run(workdir: Path) -> None:
 
 def test_collect_then_train_on_the_file(workdir: Path) -> None:
     out = workdir / "demos" / "mc.npz"
-    _run(["collect", "--env", ENV, "--n-trajectories", "3", "--seed", "1", "--out", str(out), "--random-episodes",
-          "2", "--verbose", "0"], workdir)  # fmt: skip
+    _run(
+        [
+            "collect",
+            "--env",
+            ENV,
+            "--n-trajectories",
+            "3",
+            "--seed",
+            "1",
+            "--out",
+            str(out),
+            "--random-episodes",
+            "2",
+            "--verbose",
+            "0",
+        ],
+        workdir,
+    )
     buffer = load_demonstrations(out)
     assert buffer.n_trajectories == 3 and buffer.env_id == ENV and buffer.random_return is not None
     assert np.mean(buffer.trajectory_returns()) > -200.0, "the bundled expert reaches the flag"
-    args = train.build_parser().parse_args([*TRAIN_ARGS, "--demos", str(out), "-f", str(workdir / "l2"), "--verbose",
-                                            "0"])  # fmt: skip
+    args = train.build_parser().parse_args(
+        [*TRAIN_ARGS, "--demos", str(out), "-f", str(workdir / "l2"), "--verbose", "0"]
+    )
     run = train.run(args)
     assert run == workdir / "l2" / "batchirl" / f"{ENV}_1" and (run / f"{ENV}.zip").is_file()
 
@@ -103,8 +127,22 @@ def test_collect_then_train_on_the_file(workdir: Path) -> None:
 def test_collect_from_a_saved_model(workdir: Path) -> None:
     model = workdir / "logs" / "batchirl" / f"{ENV}_1" / f"{ENV}.zip"
     out = workdir / "from_model.npz"
-    main_collect(["--env", ENV, "--n-trajectories", "1", "--model", str(model), "--out", str(out),
-                  "--random-episodes", "0", "--verbose", "0"])  # fmt: skip
+    main_collect(
+        [
+            "--env",
+            ENV,
+            "--n-trajectories",
+            "1",
+            "--model",
+            str(model),
+            "--out",
+            str(out),
+            "--random-episodes",
+            "0",
+            "--verbose",
+            "0",
+        ]
+    )
     assert load_demonstrations(out).n_trajectories == 1
 
 
@@ -175,6 +213,9 @@ def test_zoo_registration_and_zoo_enjoy(workdir: Path) -> None:
         assert module.ALGOS["batchirl"] is BatchIRL and module.ALGOS["offline_ddqn"].__name__ == "OfflineDDQN"
     _, path, _ = importlib.import_module("rl_zoo3.utils").get_model_path(0, str(workdir / "logs"), "batchirl", ENV)
     assert Path(path) == workdir / "logs" / "batchirl" / f"{ENV}_1" / f"{ENV}.zip"
-    out = _run(["enjoy", "--algo", "batchirl", "--env", ENV, "-f", "logs", "--no-render", "-n", "250"], workdir,
-               module="sb3_batchirl.zoo_integration")  # fmt: skip
+    out = _run(
+        ["enjoy", "--algo", "batchirl", "--env", ENV, "-f", "logs", "--no-render", "-n", "250"],
+        workdir,
+        module="sb3_batchirl.zoo_integration",
+    )
     assert "Mean reward" in out.stdout

@@ -16,10 +16,30 @@ from sb3_batchirl.irl.checkpoint import read_checkpoint
 
 ROOT = Path(__file__).resolve().parent.parent
 # Iteration 2's solver takes a few seconds, long enough to kill the run inside it.
-PARAMS = ["n_timesteps:2", "solver_steps:3000", "accuracy_change_tol:0", "tril_kwargs.max_steps:200",
-          "tril_kwargs.eval_interval:100", "estimator_kwargs.max_steps:120", "estimator_kwargs.eval_interval:60"]
-ARGS = ["train", "--env", "MountainCar-v0", "--n-trajectories", "4", "--seed", "0", "--device", "cpu",
-        "--verbose", "0", "-params", *PARAMS]  # fmt: skip
+PARAMS = [
+    "n_timesteps:2",
+    "solver_steps:3000",
+    "accuracy_change_tol:0",
+    "tril_kwargs.max_steps:200",
+    "tril_kwargs.eval_interval:100",
+    "estimator_kwargs.max_steps:120",
+    "estimator_kwargs.eval_interval:60",
+]
+ARGS = [
+    "train",
+    "--env",
+    "MountainCar-v0",
+    "--n-trajectories",
+    "4",
+    "--seed",
+    "0",
+    "--device",
+    "cpu",
+    "--verbose",
+    "0",
+    "-params",
+    *PARAMS,
+]
 
 
 def _env() -> dict[str, str]:
@@ -27,8 +47,13 @@ def _env() -> dict[str, str]:
 
 
 def _train(folder: Path, *extra: str) -> None:
-    out = subprocess.run([sys.executable, "-m", "sb3_batchirl", *ARGS, "-f", str(folder), *extra], env=_env(),
-                         capture_output=True, text=True, timeout=600)  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-m", "sb3_batchirl", *ARGS, "-f", str(folder), *extra],
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert out.returncode == 0, out.stderr[-3000:]
 
 
@@ -39,8 +64,13 @@ def _rows(path: Path, drop: str = "seconds") -> list[dict[str, str]]:
 
 def test_sigkill_mid_iteration_then_resume_matches_uninterrupted(tmp_path: Path) -> None:
     killed = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-m", "sb3_batchirl", *ARGS, "-f", str(killed)], env=_env(),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sb3_batchirl", *ARGS, "-f", str(killed)],
+        env=_env(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     run_dir = killed / "batchirl" / "MountainCar-v0_1"
     checkpoint = run_dir / "checkpoint.zip"
     try:
@@ -60,8 +90,13 @@ def test_sigkill_mid_iteration_then_resume_matches_uninterrupted(tmp_path: Path)
     assert (state.iterations_done, state.finished) == (1, False)
     assert not (run_dir / "MountainCar-v0.zip").exists()
 
-    out = subprocess.run([sys.executable, "-m", "sb3_batchirl", "train", "--resume", str(run_dir)], env=_env(),
-                         capture_output=True, text=True, timeout=600)  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-m", "sb3_batchirl", "train", "--resume", str(run_dir)],
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     _train(tmp_path / "straight")
     reference = tmp_path / "straight" / "batchirl" / "MountainCar-v0_1"
@@ -71,6 +106,11 @@ def test_sigkill_mid_iteration_then_resume_matches_uninterrupted(tmp_path: Path)
 
 
 def test_resume_of_a_folder_that_is_not_a_run(tmp_path: Path) -> None:
-    out = subprocess.run([sys.executable, "-m", "sb3_batchirl", "train", "--resume", str(tmp_path)], env=_env(),
-                         capture_output=True, text=True, timeout=300)  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-m", "sb3_batchirl", "train", "--resume", str(tmp_path)],
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert out.returncode != 0 and "not a run folder" in out.stderr

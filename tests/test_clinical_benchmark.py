@@ -32,12 +32,14 @@ def small():
 
 
 def test_top_k_on_a_hand_made_example() -> None:
-    scores = np.array([
-        [0.1, 0.5, 0.2, 0.9, 0.0],  # order 3, 1, 2, 0, 4
-        [0.3, 0.3, 0.3, 0.0, 0.0],  # ties: 0, 1, 2 (lower action first, as argmax)
-        [0.0, 0.1, 0.2, 0.3, 0.4],  # order 4, 3, 2, 1, 0
-        [1.0, 0.0, 0.0, 0.0, 0.5],  # order 0, 4, 1, 2, 3
-    ])  # fmt: skip
+    scores = np.array(
+        [
+            [0.1, 0.5, 0.2, 0.9, 0.0],  # order 3, 1, 2, 0, 4
+            [0.3, 0.3, 0.3, 0.0, 0.0],  # ties: 0, 1, 2 (lower action first, as argmax)
+            [0.0, 0.1, 0.2, 0.3, 0.4],  # order 4, 3, 2, 1, 0
+            [1.0, 0.0, 0.0, 0.0, 0.5],  # order 0, 4, 1, 2, 3
+        ]
+    )
     actions = np.array([3, 1, 2, 2])
     assert clinical.top_k_accuracy(scores, actions, 1) == pytest.approx(1 / 4)  # row 0 only
     assert clinical.top_k_accuracy(scores, actions, 3) == pytest.approx(3 / 4)  # rows 0, 1, 2; in row 3 action 2 is 4th
@@ -58,8 +60,15 @@ def test_random_scores_give_the_expected_top_k() -> None:
 def test_reward_sentence_follows_the_numbers() -> None:
     centre = [-1.0, -0.5, 0.0, 0.5, 1.0]
     base = [0.0, 0.1, 0.2, 0.3, 0.4]  # reward rises with the feature: falls as it falls
-    additive = {"MeanBP": {"bin": [0, 1, 2, 3, 4], "centre": centre, "count": [1] * 5, "none": base,
-                           "high": [b - 0.05 for b in base]}}  # fmt: skip
+    additive = {
+        "MeanBP": {
+            "bin": [0, 1, 2, 3, 4],
+            "centre": centre,
+            "count": [1] * 5,
+            "none": base,
+            "high": [b - 0.05 for b in base],
+        }
+    }
     text = reward_sentence([additive])
     assert "mean blood pressure falls, the reward of a high dose falls" in text
     assert "same in every bin (-0.0500)" in text and "prefers no vasopressor" in text
@@ -92,8 +101,11 @@ def test_every_method_gets_the_inner_validation_fraction() -> None:
     settings = clinical._settings(clinical.build_parser().parse_args(["--quick"]))
     for method in METHOD_NAMES:
         cfg = method_config(method, settings["overrides"], clinical.BASELINE_FEATURES)
-        fraction = cfg["batchirl_kwargs"]["validation_fraction"] if "batchirl_kwargs" in cfg else cfg.get(
-            "validation_fraction", clinical.INNER_VALIDATION)  # fmt: skip
+        fraction = (
+            cfg["batchirl_kwargs"]["validation_fraction"]
+            if "batchirl_kwargs" in cfg
+            else cfg.get("validation_fraction", clinical.INNER_VALIDATION)
+        )
         assert fraction == clinical.INNER_VALIDATION, method
     with pytest.raises(SystemExit, match="60/20/20"):
         clinical._settings(clinical.build_parser().parse_args(["--set", "validation_fraction:0.3"]))

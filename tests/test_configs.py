@@ -70,8 +70,13 @@ def test_config_values_are_the_class_defaults() -> None:
 
 
 def test_env_entry_and_params_override_default(tmp_path: Path) -> None:
-    conf = _write(tmp_path, {"default": {"gamma": 0.9, "tril_kwargs": {"max_steps": 10, "batch_size": 8}},
-                             "Foo-v0": {"tril_kwargs": {"max_steps": 20}}})  # fmt: skip
+    conf = _write(
+        tmp_path,
+        {
+            "default": {"gamma": 0.9, "tril_kwargs": {"max_steps": 10, "batch_size": 8}},
+            "Foo-v0": {"tril_kwargs": {"max_steps": 20}},
+        },
+    )
     hp = load_config("Foo-v0", conf, parse_params(["tril_kwargs.batch_size:16", "gamma:0.5", "n_timesteps:3"]))
     assert hp == {"gamma": 0.5, "n_timesteps": 3, "tril_kwargs": {"max_steps": 20, "batch_size": 16}}
 
@@ -171,9 +176,14 @@ def test_eval_like_strings_stay_strings(tmp_path: Path) -> None:
     payload = f"__import__('pathlib').Path('{marker}').touch()"
     parsed = parse_params([f"weight_method:{payload}", "policy_kwargs:dict(net_arch=[8])"])
     assert parsed == {"weight_method": payload, "policy_kwargs": "dict(net_arch=[8])"}
-    for params in ([f"weight_method:{payload}"], ["policy_kwargs:dict(net_arch=[8])"],
-                   [f"estimator_kwargs.activation_fn:{payload}"], [f"solver_kwargs.learning_rate:{payload}"],
-                   [f"tril_kwargs.activation:{payload}"], [f"policy_kwargs.optimizer_class:{payload}"]):  # fmt: skip
+    for params in (
+        [f"weight_method:{payload}"],
+        ["policy_kwargs:dict(net_arch=[8])"],
+        [f"estimator_kwargs.activation_fn:{payload}"],
+        [f"solver_kwargs.learning_rate:{payload}"],
+        [f"tril_kwargs.activation:{payload}"],
+        [f"policy_kwargs.optimizer_class:{payload}"],
+    ):
         with pytest.raises(ConfigError):
             load_config("CartPole-v1", overrides=parse_params(params))
     conf = _write(tmp_path, f'X-v0:\n  features: "{payload}"\n  policy_kwargs: "dict(net_arch=[8])"\n')

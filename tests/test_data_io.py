@@ -25,7 +25,11 @@ def _assert_same(a: DemonstrationBuffer, b: DemonstrationBuffer) -> None:
     np.testing.assert_array_equal(a.trajectory_ids, b.trajectory_ids)
     assert a.observation_space == b.observation_space and a.action_space == b.action_space
     assert (a.env_id, a.expert_return, a.random_return, a.has_rewards) == (
-        b.env_id, b.expert_return, b.random_return, b.has_rewards)
+        b.env_id,
+        b.expert_return,
+        b.random_return,
+        b.has_rewards,
+    )
 
 
 def test_round_trip_bit_exact(buffer: DemonstrationBuffer, tmp_path: Path) -> None:
@@ -97,8 +101,9 @@ def test_collect_demonstrations_records_ends_and_return() -> None:
     # The angle-following policy balances for 20 steps: every episode is cut by the time limit.
     assert np.all(lengths == 20) and not buf.traj_terminated.any()
     assert buf.expert_return == pytest.approx(20.0)
-    again = collect_demonstrations(lambda obs: int(obs[2] > 0), gym.make("CartPole-v1", max_episode_steps=20), 3,
-                                   seed=0)
+    again = collect_demonstrations(
+        lambda obs: int(obs[2] > 0), gym.make("CartPole-v1", max_episode_steps=20), 3, seed=0
+    )
     np.testing.assert_array_equal(again.flat()["observations"], buf.flat()["observations"])
     falls = collect_demonstrations(lambda obs: 0, "CartPole-v1", n_trajectories=2, seed=1)
     assert falls.traj_terminated.all()  # always pushing left ends by termination

@@ -53,9 +53,15 @@ def tabular_buffer(n_episodes: int = 120, length: int = 8, seed: int = 0) -> Dem
                 break
             s = NEXT_STATE[s, a]
     return DemonstrationBuffer(
-        spaces.Discrete(N_STATES), spaces.Discrete(N_ACTIONS), np.array(obs), np.array(acts), np.array(nxt),
-        np.array(term), np.array(trunc), device="cpu",
-    )  # fmt: skip
+        spaces.Discrete(N_STATES),
+        spaces.Discrete(N_ACTIONS),
+        np.array(obs),
+        np.array(acts),
+        np.array(nxt),
+        np.array(term),
+        np.array(trunc),
+        device="cpu",
+    )
 
 
 def closed_form(next_state: np.ndarray, terminal: np.ndarray, probs: np.ndarray, phi: np.ndarray) -> np.ndarray:
@@ -104,9 +110,15 @@ def _two_state_buffer(terminal: bool) -> DemonstrationBuffer:
     obs, acts = np.array([0, 0, 1, 1] * 20), np.array([0, 1, 0, 1] * 20)
     flags = np.ones(len(obs), dtype=bool)
     return DemonstrationBuffer(
-        spaces.Discrete(2), spaces.Discrete(2), obs, acts, 1 - obs, flags & terminal, flags & (not terminal),
+        spaces.Discrete(2),
+        spaces.Discrete(2),
+        obs,
+        acts,
+        1 - obs,
+        flags & terminal,
+        flags & (not terminal),
         device="cpu",
-    )  # fmt: skip
+    )
 
 
 @pytest.mark.parametrize("mode", ["plain", "robust"])
@@ -117,8 +129,9 @@ def test_time_limit_ends_bootstrap_and_terminals_do_not(terminal: bool, mode: st
     phi = all_phi(features, 2)
     flip = np.array([[1, 1], [0, 0]])
     truth = phi if terminal else closed_form(flip, np.zeros((2, 2), dtype=bool), probs, phi)
-    dsfn = DSFN(_two_state_buffer(terminal), features, gamma=GAMMA, mode=mode, max_steps=1000, patience=100, seed=0,
-                **FAST)  # fmt: skip
+    dsfn = DSFN(
+        _two_state_buffer(terminal), features, gamma=GAMMA, mode=mode, max_steps=1000, patience=100, seed=0, **FAST
+    )
     dsfn.evaluate(table_policy(probs))
     estimate = dsfn.mu_all(np.arange(2))
     assert max_relative_error(estimate, truth) <= 0.05
@@ -140,9 +153,15 @@ def expert_only_buffer(n_episodes: int = 30) -> DemonstrationBuffer:
             nxt.append(s)
     ends = np.arange(len(obs)) % 6 == 5
     return DemonstrationBuffer(
-        spaces.Discrete(N_STATES), spaces.Discrete(N_ACTIONS), np.array(obs), np.array(acts), np.array(nxt),
-        np.zeros(len(obs), dtype=bool), ends, device="cpu",
-    )  # fmt: skip
+        spaces.Discrete(N_STATES),
+        spaces.Discrete(N_ACTIONS),
+        np.array(obs),
+        np.array(acts),
+        np.array(nxt),
+        np.zeros(len(obs), dtype=bool),
+        ends,
+        device="cpu",
+    )
 
 
 def test_robust_estimates_stay_in_the_feasible_box_off_support() -> None:
@@ -218,9 +237,15 @@ def test_expert_feature_expectations_is_exact() -> None:
     features = onehot_features(3, 2)
     obs, acts = np.array([0, 1, 2, 2, 0]), np.array([1, 0, 1, 0, 0])
     buffer = DemonstrationBuffer(
-        spaces.Discrete(3), spaces.Discrete(2), obs, acts, np.array([1, 2, 0, 0, 1]),
-        np.array([0, 0, 1, 0, 0], dtype=bool), np.array([0, 0, 0, 0, 1], dtype=bool), device="cpu",
-    )  # fmt: skip
+        spaces.Discrete(3),
+        spaces.Discrete(2),
+        obs,
+        acts,
+        np.array([1, 2, 0, 0, 1]),
+        np.array([0, 0, 1, 0, 0], dtype=bool),
+        np.array([0, 0, 0, 0, 1], dtype=bool),
+        device="cpu",
+    )
     phi = all_phi(features, 3)[obs, acts]
     gamma = 0.5
     want = ((phi[0] + gamma * phi[1] + gamma**2 * phi[2]) + (phi[3] + gamma * phi[4])) / 2
@@ -276,9 +301,14 @@ def test_action_probabilities_from_callables() -> None:
     np.testing.assert_array_equal(action_probabilities(lambda o: table, obs, 2), table)
     np.testing.assert_array_equal(action_probabilities(lambda o: th.as_tensor(table), obs, 2), table)
     bad_outputs = [
-        table * 2, -table, np.full((4, 2), np.nan), table[:3], np.array([0, 1, 2, 1]), np.array([0.5, 1, 0, 1]),
+        table * 2,
+        -table,
+        np.full((4, 2), np.nan),
+        table[:3],
+        np.array([0, 1, 2, 1]),
+        np.array([0.5, 1, 0, 1]),
         np.zeros((4, 2, 1)),
-    ]  # fmt: skip
+    ]
     for bad in bad_outputs:
         with pytest.raises(ValueError):
             action_probabilities(lambda o, bad=bad: bad, obs, 2)
@@ -322,8 +352,9 @@ def test_tree_backup_start_estimate_is_the_data_return_for_the_data_policy() -> 
     features = onehot_features(3, 2)
     obs, acts, nxt = np.array([0, 1, 2, 2, 0]), np.array([0, 1, 0, 0, 0]), np.array([1, 2, 0, 0, 1])
     ends = np.array([0, 0, 1, 0, 1], dtype=bool)
-    buffer = DemonstrationBuffer(spaces.Discrete(3), spaces.Discrete(2), obs, acts, nxt, ends, np.zeros(5, bool),
-                                 device="cpu")  # fmt: skip
+    buffer = DemonstrationBuffer(
+        spaces.Discrete(3), spaces.Discrete(2), obs, acts, nxt, ends, np.zeros(5, bool), device="cpu"
+    )
 
     def data_policy(o: np.ndarray) -> np.ndarray:
         return (np.asarray(o).reshape(-1) == 1).astype(np.int64)  # action 1 in state 1, else 0: the data's choice
@@ -331,8 +362,9 @@ def test_tree_backup_start_estimate_is_the_data_return_for_the_data_policy() -> 
     truth = expert_feature_expectations(buffer, features, GAMMA)
     results = {}
     for start in ("tree_backup", "network"):
-        dsfn = DSFN(buffer, features, gamma=GAMMA, max_steps=1, eval_interval=1, start_estimate=start, seed=0,
-                    device="cpu")  # fmt: skip
+        dsfn = DSFN(
+            buffer, features, gamma=GAMMA, max_steps=1, eval_interval=1, start_estimate=start, seed=0, device="cpu"
+        )
         results[start] = dsfn.evaluate(data_policy).mu
     np.testing.assert_allclose(results["tree_backup"], truth, rtol=1e-5, atol=1e-6)
     assert max_relative_error(results["network"], truth) > 0.05  # one step of training is far from it
@@ -340,8 +372,10 @@ def test_tree_backup_start_estimate_is_the_data_return_for_the_data_policy() -> 
         DSFN(buffer, features, start_estimate="magic", device="cpu")
 
 
-@pytest.mark.parametrize(("given", "want"), [({}, 1.0), ({"support_weight": None}, 1.0),
-                                             ({"support_weight": 0.25}, 0.25), ({"mode": "plain"}, 0.0)])  # fmt: skip
+@pytest.mark.parametrize(
+    ("given", "want"),
+    [({}, 1.0), ({"support_weight": None}, 1.0), ({"support_weight": 0.25}, 0.25), ({"mode": "plain"}, 0.0)],
+)
 def test_batchirl_dsfn_adds_the_one_deviation_prior_unless_told(given: dict, want: float) -> None:
     from sb3_batchirl.irl.estimators import make_estimator
 

@@ -44,8 +44,16 @@ def test_exact_model_recovers_off_support_successor_features(model) -> None:
     features = onehot_features()
     never_terminal = np.zeros((N_STATES, N_ACTIONS), dtype=bool)
     truth = closed_form(NEXT_STATE, never_terminal, TARGET_PROBS, all_phi(features, N_STATES))
-    dsfn = DSFN(expert_only_buffer(), features, gamma=GAMMA, max_steps=2000, patience=100, seed=0,
-                transition_model=model, **FAST)  # fmt: skip
+    dsfn = DSFN(
+        expert_only_buffer(),
+        features,
+        gamma=GAMMA,
+        max_steps=2000,
+        patience=100,
+        seed=0,
+        transition_model=model,
+        **FAST,
+    )
     result = dsfn.evaluate(table_policy(TARGET_PROBS))
     error = max_relative_error(dsfn.mu_all(np.arange(N_STATES)), truth)
     if model is None:  # the data alone say nothing about the untaken actions: far off (89% when measured)

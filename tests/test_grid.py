@@ -25,9 +25,18 @@ def _jobs(overrides: dict | None = None, methods: tuple[str, ...] = ("random", "
 
 
 def _row(job: grid.Job, status: str = "ok") -> dict:
-    return {"env": job.env_id, "n_trajectories": job.n_trajectories, "method": job.method, "seed": job.seed,
-            "config_hash": grid.config_hash(job.config), "status": status, "return_mean": -150.0, "score": 0.5,
-            "seconds": 1.0, "config": job.config}  # fmt: skip
+    return {
+        "env": job.env_id,
+        "n_trajectories": job.n_trajectories,
+        "method": job.method,
+        "seed": job.seed,
+        "config_hash": grid.config_hash(job.config),
+        "status": status,
+        "return_mean": -150.0,
+        "score": 0.5,
+        "seconds": 1.0,
+        "config": job.config,
+    }
 
 
 def test_resume_skips_finished_runs(tmp_path: Path) -> None:
@@ -57,8 +66,16 @@ def test_failed_runs_count_as_finished_unless_retried(tmp_path: Path) -> None:
 
 def test_summary_mean_and_standard_error_are_exact(tmp_path: Path) -> None:
     csv_path = tmp_path / "runs.csv"
-    base = {"env": "E-v0", "n_trajectories": 10, "method": "m", "config_hash": "h", "status": "ok",
-            "expert_return": 10.0, "random_return": 0.0, "seconds": 2.0}  # fmt: skip
+    base = {
+        "env": "E-v0",
+        "n_trajectories": 10,
+        "method": "m",
+        "config_hash": "h",
+        "status": "ok",
+        "expert_return": 10.0,
+        "random_return": 0.0,
+        "seconds": 2.0,
+    }
     for seed, ret in enumerate([1.0, 2.0, 4.0]):
         grid.append_row(csv_path, {**base, "seed": seed, "return_mean": ret, "score": ret / 10.0})
     grid.append_row(csv_path, {**base, "seed": 3, "status": "error", "error": "boom"})
@@ -77,8 +94,13 @@ def test_summary_mean_and_standard_error_are_exact(tmp_path: Path) -> None:
 
 
 def test_method_config_routes_overrides() -> None:
-    overrides = {"solver_steps": 50, "estimator_kwargs": {"max_steps": 9}, "tril_kwargs": {"max_steps": 7},
-                 "scirl": {"n_iterations": 3}, "lstd_mu": {"estimator_kwargs": {"reg": 0.1}}}  # fmt: skip
+    overrides = {
+        "solver_steps": 50,
+        "estimator_kwargs": {"max_steps": 9},
+        "tril_kwargs": {"max_steps": 7},
+        "scirl": {"n_iterations": 3},
+        "lstd_mu": {"estimator_kwargs": {"reg": 0.1}},
+    }
     assert method_config("batchirl", overrides)["batchirl_kwargs"]["estimator_kwargs"] == {"max_steps": 9}
     lstd = method_config("lstd_mu", overrides, "tril")["batchirl_kwargs"]
     assert lstd["estimator"] == "lstd_mu" and lstd["features"] == "tril" and lstd["estimator_kwargs"] == {"reg": 0.1}
@@ -117,8 +139,24 @@ def test_random_policy_scores_near_the_random_reference() -> None:
 
 
 def test_end_to_end_tiny_grid(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    argv = ["--envs", ENV, "--sizes", "1", "--methods", "random", "il", "--seeds", "0", "--workers", "1",
-            "--out", str(tmp_path), "--set", "tril_kwargs.max_steps:200", "tril_kwargs.eval_interval:100"]  # fmt: skip
+    argv = [
+        "--envs",
+        ENV,
+        "--sizes",
+        "1",
+        "--methods",
+        "random",
+        "il",
+        "--seeds",
+        "0",
+        "--workers",
+        "1",
+        "--out",
+        str(tmp_path),
+        "--set",
+        "tril_kwargs.max_steps:200",
+        "tril_kwargs.eval_interval:100",
+    ]
     grid.main(argv)
     rows = grid.read_rows(tmp_path / "runs.csv")
     assert [(r["method"], r["status"]) for r in rows] == [("random", "ok"), ("il", "ok")]
@@ -163,8 +201,24 @@ def test_larger_sizes_use_a_generated_and_cached_file(tmp_path: Path, monkeypatc
 
     monkeypatch.setattr(methods, "BUNDLED_TRAJECTORIES", 5)
     monkeypatch.setattr(bundled, "generate_demonstrations", fake_generate)
-    argv = ["--envs", ENV, "--sizes", "1", "8", "--methods", "random", "--seeds", "0", "1", "--workers", "1",
-            "--episodes", "2", "--out", str(tmp_path)]  # fmt: skip
+    argv = [
+        "--envs",
+        ENV,
+        "--sizes",
+        "1",
+        "8",
+        "--methods",
+        "random",
+        "--seeds",
+        "0",
+        "1",
+        "--workers",
+        "1",
+        "--episodes",
+        "2",
+        "--out",
+        str(tmp_path),
+    ]
     grid.main(argv)
     cached = methods.generated_path(tmp_path, ENV, 8)
     assert cached.is_file() and calls == [8]

@@ -80,14 +80,35 @@ def assert_round_trip(buf: DemonstrationBuffer, path: Path) -> None:
 # ----- DemonstrationBuffer(...) from flat arrays -----------------------------------------------------------
 # Corruption -> True: never valid, must be refused; False: valid, must load; None: depends on the space.
 FLAT_CORRUPTIONS = {
-    "nan_obs": True, "inf_next_obs": True, "huge_obs": None, "obs_wrong_shape": True, "obs_strings": True,
-    "obs_object_dtype": True, "obs_int_dtype": False, "actions_out_of_range": True, "actions_float": True,
-    "actions_column": False, "actions_wide": True, "flags_float01": False, "flags_half": True,
-    "flags_wrong_length": True, "no_last_end": True, "extra_end": False, "both_flags": False,
-    "broken_continuity": True, "rewards_nan": True, "rewards_huge": True, "rewards_wrong_length": True,
-    "ids_duplicate": True, "ids_float": True, "ids_wrong_length": True, "box_action_space": True,
-    "multibinary_obs_space": True, "space_not_a_space": True, "empty": True,
-}  # fmt: skip
+    "nan_obs": True,
+    "inf_next_obs": True,
+    "huge_obs": None,
+    "obs_wrong_shape": True,
+    "obs_strings": True,
+    "obs_object_dtype": True,
+    "obs_int_dtype": False,
+    "actions_out_of_range": True,
+    "actions_float": True,
+    "actions_column": False,
+    "actions_wide": True,
+    "flags_float01": False,
+    "flags_half": True,
+    "flags_wrong_length": True,
+    "no_last_end": True,
+    "extra_end": False,
+    "both_flags": False,
+    "broken_continuity": True,
+    "rewards_nan": True,
+    "rewards_huge": True,
+    "rewards_wrong_length": True,
+    "ids_duplicate": True,
+    "ids_float": True,
+    "ids_wrong_length": True,
+    "box_action_space": True,
+    "multibinary_obs_space": True,
+    "space_not_a_space": True,
+    "empty": True,
+}
 
 
 def _corrupt_observations(name: str, kw: dict[str, Any], k: int, inner: np.ndarray) -> bool:
@@ -201,14 +222,16 @@ def flat_cases(draw: Any) -> tuple[dict[str, Any], list[str]]:
     trunc = np.zeros_like(term)
     trunc[ends] = ~term[ends]
     kw: dict[str, Any] = {
-        "observation_space": obs_space, "action_space": action_space,
+        "observation_space": obs_space,
+        "action_space": action_space,
         "observations": np.concatenate([s[:-1] for s in states]),
         "next_observations": np.concatenate([s[1:] for s in states]),
         "actions": rng.integers(action_space.start, action_space.start + action_space.n, size=len(term)),
-        "terminations": term, "truncations": trunc,
+        "terminations": term,
+        "truncations": trunc,
         "rewards": rng.normal(size=len(term)).astype(np.float32) if draw(st.booleans()) else None,
         "trajectory_ids": rng.permutation(100)[: len(lengths)] if draw(st.booleans()) else None,
-    }  # fmt: skip
+    }
     names = draw(st.lists(st.sampled_from(sorted(FLAT_CORRUPTIONS)), max_size=3, unique=True))
     names.sort(key=lambda name: name != "extra_end")  # first: later corruptions see the final trajectory count
     return kw, [name for name in names if _corrupt(name, kw, draw(st.integers(0, 100)), ends)]
@@ -257,8 +280,16 @@ def test_flat_array_constructor(case: tuple[dict[str, Any], list[str]], scratch:
 
 # ----- DemonstrationBuffer.from_trajectories --------------------------------------------------------------
 BOX = spaces.Box(-10.0, 10.0, (2,), np.float32)
-TRAJ_MUST_REFUSE = ("no_trajectories", "empty_trajectory", "obs_one_short", "duplicate_ids", "mixed_rewards",
-                    "other_obs_width", "terminal_not_bool", "nan_rewards")  # fmt: skip
+TRAJ_MUST_REFUSE = (
+    "no_trajectories",
+    "empty_trajectory",
+    "obs_one_short",
+    "duplicate_ids",
+    "mixed_rewards",
+    "other_obs_width",
+    "terminal_not_bool",
+    "nan_rewards",
+)
 
 
 @st.composite
@@ -272,13 +303,15 @@ def trajectory_cases(draw: Any) -> tuple[list[dict[str, Any]], list[str]]:
     for j in range(count):
         length = draw(st.integers(0, 4))
         names += ["empty_trajectory"] if length == 0 else []
-        fields.append({
-            "obs": rng.uniform(-9, 9, size=(length + 1, 2)).astype(np.float32),
-            "acts": rng.integers(0, 3, size=length),
-            "terminal": bool(rng.random() < 0.5),
-            "rewards": rng.normal(size=length).astype(np.float32) if with_rewards else None,
-            "traj_id": {"none": None, "unique": 1000 + j, "small": int(rng.integers(0, 3))}[ids],
-        })  # fmt: skip
+        fields.append(
+            {
+                "obs": rng.uniform(-9, 9, size=(length + 1, 2)).astype(np.float32),
+                "acts": rng.integers(0, 3, size=length),
+                "terminal": bool(rng.random() < 0.5),
+                "rewards": rng.normal(size=length).astype(np.float32) if with_rewards else None,
+                "traj_id": {"none": None, "unique": 1000 + j, "small": int(rng.integers(0, 3))}[ids],
+            }
+        )
     if ids == "small" and len({f["traj_id"] for f in fields}) < len(fields):
         names.append("duplicate_ids")
     for name in draw(st.lists(st.sampled_from(TRAJ_MUST_REFUSE[2:]), max_size=2, unique=True)) if fields else []:
@@ -334,12 +367,28 @@ def test_from_trajectories_refuses_non_trajectories_with_type_error() -> None:
 MIMIC_FEATURES = ("HR", "BUN", "gender")  # one z-scored, one log-scaled and one binary column
 # Corruption -> True: must be refused; False: valid, must load; None: either (checked if it loads).
 MIMIC_CORRUPTIONS = {
-    "duplicate_row": True, "empty_cell": True, "nan_cell": True, "inf_cell": True, "text_cell": True,
-    "overflow_cell": True, "negative_dose": True, "died_is_2": True, "fractional_bloc": True,
-    "bun_below_log_domain": True, "missing_column": True, "duplicated_column": True, "short_row": True,
-    "header_only": True, "empty_file": True, "no_nonzero_dose": True, "bad_bins": True,
-    "odd_header_spelling": False, "extra_column": False, "blank_lines": False, "bins_given": False,
-}  # fmt: skip
+    "duplicate_row": True,
+    "empty_cell": True,
+    "nan_cell": True,
+    "inf_cell": True,
+    "text_cell": True,
+    "overflow_cell": True,
+    "negative_dose": True,
+    "died_is_2": True,
+    "fractional_bloc": True,
+    "bun_below_log_domain": True,
+    "missing_column": True,
+    "duplicated_column": True,
+    "short_row": True,
+    "header_only": True,
+    "empty_file": True,
+    "no_nonzero_dose": True,
+    "bad_bins": True,
+    "odd_header_spelling": False,
+    "extra_column": False,
+    "blank_lines": False,
+    "bins_given": False,
+}
 
 
 @st.composite
@@ -367,8 +416,12 @@ def mimic_cases(draw: Any) -> tuple[list[list[str]], list[str], tuple[float, ...
         if cell is not None:
             rows[r][c] = cell
         elif name in ("negative_dose", "died_is_2", "fractional_bloc", "bun_below_log_domain"):
-            col, value = {"negative_dose": (3, "-1"), "died_is_2": (2, "2"), "fractional_bloc": (1, "1.5"),
-                          "bun_below_log_domain": (5, "-0.5")}[name]  # fmt: skip
+            col, value = {
+                "negative_dose": (3, "-1"),
+                "died_is_2": (2, "2"),
+                "fractional_bloc": (1, "1.5"),
+                "bun_below_log_domain": (5, "-0.5"),
+            }[name]
             rows[r][col] = value
         elif name == "duplicate_row":
             rows.append(list(rows[r]))
@@ -456,9 +509,12 @@ BATCHIRL_KEYS = sorted(allowed_keys(BatchIRL, exclude=_IN_CODE))
 _SCALARS = st.one_of(st.none(), st.booleans(), st.integers(-3, 10**6), st.floats(), st.text(max_size=6))
 _NESTED_KEYS = st.sampled_from(["net_arch", "max_steps", "activation_fn", "mode", "bcq_threshold", "x"])
 _VALUES = st.one_of(
-    _SCALARS, st.lists(st.integers(-2, 300), max_size=3),
+    _SCALARS,
+    st.lists(st.integers(-2, 300), max_size=3),
     st.dictionaries(_NESTED_KEYS, _SCALARS | st.lists(st.integers(-1, 64), max_size=2), max_size=2),
-)  # fmt: skip
+)
+
+
 def _plausible(name: str) -> st.SearchStrategy[Any]:
     """Values of the keyword's own type (from its default), hostile ones included: NaN/inf, negatives, typos."""
     default = inspect.signature(BatchIRL).parameters[name].default
@@ -482,7 +538,7 @@ _CONFIG_TEXT = st.one_of(
     st.text(max_size=40),  # arbitrary text: sometimes YAML, rarely a mapping of mappings
     st.just("!!python/object/apply:os.system ['touch {marker}']"),  # must never run
     st.just("CartPole-v1:\n  gamma: [unclosed\n"),
-)  # fmt: skip
+)
 _OVERRIDE_KEYS = st.sampled_from([*BATCHIRL_KEYS, "tril_kwargs.max_steps", "gamma.x", "a.b.c", ""])
 _OVERRIDE_VALUES = st.sampled_from(["0.5", "[64, 64]", "true", "null", "{a: 1}", "[", "!!python/name:os.system", "-5"])
 _OVERRIDE = st.one_of(*[st.builds("{}:{}".format, _OVERRIDE_KEYS, _OVERRIDE_VALUES)] * 4, st.text(max_size=12))
@@ -491,8 +547,9 @@ _OVERRIDE = st.one_of(*[st.builds("{}:{}".format, _OVERRIDE_KEYS, _OVERRIDE_VALU
 @pytest.fixture(scope="module")
 def small_buffer() -> DemonstrationBuffer:
     rng = np.random.default_rng(0)
-    trajs = [Trajectory(rng.uniform(-1, 1, (6, 2)).astype(np.float32), rng.integers(0, 2, 5), k % 2 == 0)
-             for k in range(4)]  # fmt: skip
+    trajs = [
+        Trajectory(rng.uniform(-1, 1, (6, 2)).astype(np.float32), rng.integers(0, 2, 5), k % 2 == 0) for k in range(4)
+    ]
     return DemonstrationBuffer.from_trajectories(trajs, spaces.Box(-1, 1, (2,), np.float32), spaces.Discrete(2))
 
 

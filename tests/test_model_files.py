@@ -96,10 +96,12 @@ def model_header(path: Path) -> dict[str, Any]:
 LOADERS: dict[str, tuple[str, Callable[[Path], Any], type[Exception], Callable[[Any, dict[str, Any]], None]]] = {
     "BatchIRL.load": ("model.zip", load_model, ModelFileError, lambda got, f: assert_same_model(got, f["model"])),
     "DemonstrationBuffer.load": (
-        "demos.npz", DemonstrationBuffer.load, DemonstrationFileError,
+        "demos.npz",
+        DemonstrationBuffer.load,
+        DemonstrationFileError,
         lambda got, f: assert_same_buffer(got, f["demos"]),
     ),
-}  # fmt: skip
+}
 
 
 @pytest.mark.parametrize("loader", list(LOADERS))
@@ -172,13 +174,19 @@ def test_directory_and_missing_paths(files: dict[str, Any], tmp_path: Path) -> N
 
 def test_newer_format_versions_are_refused_with_a_message(files: dict[str, Any], tmp_path: Path) -> None:
     header = model_header(files["root"] / "model.zip")
-    rewrite_zip(files["root"] / "model.zip", tmp_path / "newer.zip",
-                {"header.json": json.dumps({**header, "format_version": FORMAT_VERSION + 1}).encode()})  # fmt: skip
+    rewrite_zip(
+        files["root"] / "model.zip",
+        tmp_path / "newer.zip",
+        {"header.json": json.dumps({**header, "format_version": FORMAT_VERSION + 1}).encode()},
+    )
     with pytest.raises(ModelFileError, match=rf"newer sb3_batchirl \(format v{FORMAT_VERSION + 1}.*upgrade"):
         load_model(tmp_path / "newer.zip")
     header = model_header(files["root"] / "checkpoint.zip")
-    rewrite_zip(files["root"] / "checkpoint.zip", tmp_path / "newer_ckpt.zip",
-                {"header.json": json.dumps({**header, "checkpoint_version": 2}).encode()})  # fmt: skip
+    rewrite_zip(
+        files["root"] / "checkpoint.zip",
+        tmp_path / "newer_ckpt.zip",
+        {"header.json": json.dumps({**header, "checkpoint_version": 2}).encode()},
+    )
     with pytest.raises(ModelFileError, match=r"checkpoint v2 is newer.*upgrade"):
         read_checkpoint(tmp_path / "newer_ckpt.zip")
     with np.load(files["root"] / "demos.npz") as npz:
@@ -192,9 +200,14 @@ def test_newer_format_versions_are_refused_with_a_message(files: dict[str, Any],
 
 # ----- tampered headers (JSON: not covered by the tensor sha256s) ---------------------------------------------
 _JSON_VALUES = st.one_of(
-    st.none(), st.booleans(), st.integers(-(2**62), 2**62), st.floats(allow_infinity=False), st.text(max_size=8),
-    st.lists(st.integers(-3, 3), max_size=3), st.dictionaries(st.text(max_size=4), st.integers(), max_size=2),
-)  # fmt: skip
+    st.none(),
+    st.booleans(),
+    st.integers(-(2**62), 2**62),
+    st.floats(allow_infinity=False),
+    st.text(max_size=8),
+    st.lists(st.integers(-3, 3), max_size=3),
+    st.dictionaries(st.text(max_size=4), st.integers(), max_size=2),
+)
 # Tamperings that hit the bugs reported in test_known_loader_bugs (in offline.py and save_util.py), left out here.
 _KNOWN_BUG_PATHS = ("policy", "hyperparameters")
 
@@ -239,8 +252,11 @@ def test_tampered_model_header_is_refused_or_loads(files: dict[str, Any], tmp_pa
     assert all(th.equal(v, files["model"].policy.state_dict()[k]) for k, v in model.policy.state_dict().items())
 
 
-@settings(max_examples=max(10, HOSTILE.max_examples // 2), deadline=None,
-          suppress_health_check=[HealthCheck.function_scoped_fixture])  # fmt: skip
+@settings(
+    max_examples=max(10, HOSTILE.max_examples // 2),
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture],
+)
 @given(data=st.data())
 def test_tampered_checkpoint_is_refused_or_resumes(files: dict[str, Any], tmp_path: Path, data: Any) -> None:
     source = files["root"] / "checkpoint.zip"
@@ -274,9 +290,11 @@ def test_tampered_demonstration_header_is_refused_or_loads(files: dict[str, Any]
 
 def _tampered_model(files: dict[str, Any], tmp_path: Path, path: tuple[Any, ...], value: Any) -> Path:
     target = tmp_path / "tampered.zip"
-    rewrite_zip(files["root"] / "model.zip", target,
-                {"header.json": json.dumps(_tamper(model_header(files["root"] / "model.zip"), path, value, False))
-                 .encode()})  # fmt: skip
+    rewrite_zip(
+        files["root"] / "model.zip",
+        target,
+        {"header.json": json.dumps(_tamper(model_header(files["root"] / "model.zip"), path, value, False)).encode()},
+    )
     return target
 
 

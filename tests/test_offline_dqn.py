@@ -237,8 +237,13 @@ def test_fresh_process_loads_identical_predictions(trained: OfflineDDQN, tmp_pat
     env = {**os.environ, "PYTHONPATH": str(REPO_ROOT)}
     out = subprocess.run(
         [sys.executable, "-c", script, str(tmp_path / "model.zip")],
-        capture_output=True, text=True, env=env, cwd=REPO_ROOT, timeout=600, check=True,
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=REPO_ROOT,
+        timeout=600,
+        check=True,
+    )
     result = json.loads(out.stdout.strip().splitlines()[-1])
     np.testing.assert_array_equal(np.array(result["q"], dtype=np.float32), trained.q_values(STATES))
     assert result["a"] == trained.predict(STATES)[0].tolist()
@@ -288,9 +293,14 @@ def test_progress_bar_and_eval_callback_without_env(tmp_path: Path) -> None:
 def test_validation_early_stopping() -> None:
     # min_delta = 1 can never be beaten, so learning stops after `patience` checks past the first.
     model = OfflineDDQN(
-        "MlpPolicy", _covering_buffer(), validation_buffer=_expert_buffer(), validation_interval=10, patience=2,
-        min_delta=1.0, **FAST,
-    )  # fmt: skip
+        "MlpPolicy",
+        _covering_buffer(),
+        validation_buffer=_expert_buffer(),
+        validation_interval=10,
+        patience=2,
+        min_delta=1.0,
+        **FAST,
+    )
     model.learn(1000)
     assert model.num_timesteps == 30
     assert 0.0 <= model.best_validation_error <= 1.0

@@ -189,8 +189,10 @@ def test_kill_minus_nine_mid_iteration_then_resume(
     path, marker = tmp_path / "run.zip", tmp_path / "mid_iteration"
     proc = subprocess.Popen(
         [sys.executable, "-c", _KILLED_RUN, str(path), str(marker), json.dumps(TINY)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         deadline = time.monotonic() + 150
         while not (marker.exists() and path.exists() and read_checkpoint(path).iterations_done >= 1):

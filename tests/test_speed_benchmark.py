@@ -12,9 +12,17 @@ from sb3_batchirl.benchmarks import speed
 
 def test_throughput_measures_every_update() -> None:
     rates = speed.throughput(steps=20)
-    assert set(rates) == {"sb3_dqn_train", "offline_ddqn_none", "bare_ddqn_none", "offline_ddqn_bcq",
-                          "bare_ddqn_bcq", "dsfn_plain", "bare_dsfn_plain", "dsfn_robust",
-                          "bare_dsfn_robust"}  # fmt: skip
+    assert set(rates) == {
+        "sb3_dqn_train",
+        "offline_ddqn_none",
+        "bare_ddqn_none",
+        "offline_ddqn_bcq",
+        "bare_ddqn_bcq",
+        "dsfn_plain",
+        "bare_dsfn_plain",
+        "dsfn_robust",
+        "bare_dsfn_robust",
+    }
     assert all(rate > 0 for rate in rates.values())
 
 

@@ -94,9 +94,15 @@ def expert_demonstrations(policy: np.ndarray, horizon: int = 400) -> Demonstrati
     trunc = np.zeros(len(obs), dtype=bool)
     trunc[horizon - 1 :: horizon] = True
     return DemonstrationBuffer(
-        spaces.Discrete(N_STATES), spaces.Discrete(N_ACTIONS), obs_arr, acts_arr, NEXT[obs_arr, acts_arr],
-        np.zeros(len(obs), dtype=bool), trunc, device="cpu",
-    )  # fmt: skip
+        spaces.Discrete(N_STATES),
+        spaces.Discrete(N_ACTIONS),
+        obs_arr,
+        acts_arr,
+        NEXT[obs_arr, acts_arr],
+        np.zeros(len(obs), dtype=bool),
+        trunc,
+        device="cpu",
+    )
 
 
 def apprenticeship(mu_expert: np.ndarray, max_iterations: int = 40, tol: float = 1e-4) -> tuple[np.ndarray, list]:

@@ -52,8 +52,11 @@ def test_base_modes_are_mean_and_max_over_actions(cartpole_demos) -> None:
     flat = cartpole_demos.flat()
     obs, acts = flat["observations"][:50], flat["actions"][:50]
     table = learned.all_actions(obs)
-    for base, want in (("state_action", learned(obs, acts)), ("state_only", table.mean(axis=1)),
-                       ("state_max", table.max(axis=1))):  # fmt: skip
+    for base, want in (
+        ("state_action", learned(obs, acts)),
+        ("state_only", table.mean(axis=1)),
+        ("state_max", table.max(axis=1)),
+    ):
         reward, shaped = transfer.make_reward(learned, base, cartpole_demos)
         got = reward(obs, acts)
         assert got.shape == (50,) and got.dtype == np.float32 and not shaped
@@ -85,8 +88,9 @@ def test_signed_follows_how_the_demonstrations_end(cartpole_demos) -> None:
 def test_potential_shaping_adds_the_discounted_potential_difference() -> None:
     gamma, potential = 0.9, (lambda obs: np.asarray(obs)[:, 2] * 10.0)  # pole angle
     zero = lambda obs, acts: np.zeros(len(obs), dtype=np.float32)  # noqa: E731
-    venv = transfer.PotentialShaping(LearnedRewardVecEnvWrapper(make_vec_env("CartPole-v1", 2, seed=0), zero),
-                                     potential, gamma)  # fmt: skip
+    venv = transfer.PotentialShaping(
+        LearnedRewardVecEnvWrapper(make_vec_env("CartPole-v1", 2, seed=0), zero), potential, gamma
+    )
     obs, ended = venv.reset(), 0
     for _ in range(60):
         nxt, rewards, dones, infos = venv.step(np.ones(2, dtype=np.int64))  # always push right: the pole falls
@@ -118,8 +122,9 @@ def test_agent_config_takes_the_zoo_entry_and_scales_it() -> None:
 
 
 def jobs(scale: float = 0.01) -> list[transfer.Job]:
-    return transfer.build_jobs(["CartPole-v1"], [10], [0, 1], ["dqn"], ["state_action", "normalised"],
-                               ["original", "variant"], scale, {}, 5)  # fmt: skip
+    return transfer.build_jobs(
+        ["CartPole-v1"], [10], [0, 1], ["dqn"], ["state_action", "normalised"], ["original", "variant"], scale, {}, 5
+    )
 
 
 def test_jobs_cover_every_condition() -> None:
@@ -136,10 +141,21 @@ def test_a_row_in_the_csv_is_skipped(tmp_path) -> None:
     grid, path = jobs(), tmp_path / "runs.csv"
     done, failed = grid[0], grid[1]
     for job, status in ((done, "ok"), (failed, "error")):
-        results.append_row(path, {"env": job.env_id, "target": job.target, "n_demos": job.n_demos, "seed": job.seed,
-                                   "agent": job.agent, "condition": job.condition, "reward_mode": job.reward_mode,
-                                   "config_hash": transfer.config_hash(job.config), "status": status,
-                                   "config": job.config})  # fmt: skip
+        results.append_row(
+            path,
+            {
+                "env": job.env_id,
+                "target": job.target,
+                "n_demos": job.n_demos,
+                "seed": job.seed,
+                "agent": job.agent,
+                "condition": job.condition,
+                "reward_mode": job.reward_mode,
+                "config_hash": transfer.config_hash(job.config),
+                "status": status,
+                "config": job.config,
+            },
+        )
     rows = results.read_rows(path)
     assert [j.key for j in results.pending_jobs(grid, rows)] == [j.key for j in grid[2:]]
     assert failed in results.pending_jobs(grid, rows, retry_failed=True)
@@ -152,9 +168,19 @@ def test_quick_run_end_to_end_and_resume(tmp_path, capsys) -> None:
     argv = ["--quick", "--reward-modes", "state_action", "state_only+shaped", "--out", str(out)]
     transfer.main(argv)
     rows = results.read_rows(out / "runs.csv")
-    assert len(rows) == len(transfer.build_jobs(["CartPole-v1"], [10], [0], ["dqn", "ppo"],
-                                                ["state_action", "state_only+shaped"], ["original", "variant"],
-                                                0.01, {}, 5))  # fmt: skip
+    assert len(rows) == len(
+        transfer.build_jobs(
+            ["CartPole-v1"],
+            [10],
+            [0],
+            ["dqn", "ppo"],
+            ["state_action", "state_only+shaped"],
+            ["original", "variant"],
+            0.01,
+            {},
+            5,
+        )
+    )
     assert all(r["status"] == "ok" for r in rows), [r["error"] for r in rows if r["status"] != "ok"]
     assert all(math.isfinite(float(r["score"])) for r in rows)
     assert {r["target"] for r in rows} == {"CartPole-v1", "sb3_batchirl/CartPoleLongPole-v1"}
@@ -183,12 +209,24 @@ def test_an_unreadable_cached_model_is_trained_again(tmp_path) -> None:
 
 
 def test_summary_counts_the_seeds_where_the_random_policy_gets_more_reward() -> None:
-    base = {"target": "T", "condition": "learned", "agent": "ppo", "reward_mode": "m", "n_demos": "10", "status": "ok",
-            "score": "0.5", "return_mean": "1.0", "seconds": "1"}  # fmt: skip
-    rows = [dict(base, seed=str(s), reward_demo=str(d), reward_random=str(r))
-            for s, (d, r) in enumerate([(1.0, 2.0), (3.0, 1.0), (0.0, 0.5)])]  # fmt: skip
-    rows.append(dict(base, condition="true", reward_mode="true", n_demos="0", seed="0", reward_demo="",
-                     reward_random=""))
+    base = {
+        "target": "T",
+        "condition": "learned",
+        "agent": "ppo",
+        "reward_mode": "m",
+        "n_demos": "10",
+        "status": "ok",
+        "score": "0.5",
+        "return_mean": "1.0",
+        "seconds": "1",
+    }
+    rows = [
+        dict(base, seed=str(s), reward_demo=str(d), reward_random=str(r))
+        for s, (d, r) in enumerate([(1.0, 2.0), (3.0, 1.0), (0.0, 0.5)])
+    ]
+    rows.append(
+        dict(base, condition="true", reward_mode="true", n_demos="0", seed="0", reward_demo="", reward_random="")
+    )
     learned, true = results.summarise(rows)
     assert learned["ranked_wrong"] == 2 and learned["ranked"] == 3
     assert learned["reward_demo"] == pytest.approx(4 / 3) and learned["reward_random"] == pytest.approx(3.5 / 3)

@@ -226,8 +226,12 @@ class LSTDMu:
         known = self._next_actions >= 0
         on = next_probs[known, self._next_actions[known]] if known.any() else np.ones(1)
         return LSTDMuResult(
-            mu=mu, xi=self.xi, condition_number=cond, reg=self.reg,
-            off_support_mass=float(1.0 - on.mean()), train_seconds=time.perf_counter() - began,
+            mu=mu,
+            xi=self.xi,
+            condition_number=cond,
+            reg=self.reg,
+            off_support_mass=float(1.0 - on.mean()),
+            train_seconds=time.perf_counter() - began,
         )
 
     def _flat(self, observations: np.ndarray) -> th.Tensor:

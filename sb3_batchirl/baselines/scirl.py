@@ -180,8 +180,10 @@ class SCIRL:
         seed: int = 0,
     ) -> None:
         if mu_estimator not in ("lstd", "mc") or other_actions not in ("heuristic", "estimate"):
-            raise ValueError(f'mu_estimator must be "lstd" or "mc" and other_actions "heuristic" or "estimate"; '
-                             f"got {mu_estimator!r}, {other_actions!r}")
+            raise ValueError(
+                f'mu_estimator must be "lstd" or "mc" and other_actions "heuristic" or "estimate"; '
+                f"got {mu_estimator!r}, {other_actions!r}"
+            )
         if not 0.0 <= gamma < 1.0 or n_iterations < 0 or l2 < 0:
             raise ValueError("need 0 <= gamma < 1, n_iterations >= 0 and l2 >= 0")
         self.buffer, self.gamma = buffer, float(gamma)
@@ -206,8 +208,9 @@ class SCIRL:
             xi = lstd.evaluate("data").xi
             return lstd.psi.numpy() @ xi, xi  # mu_E(s_i, a_i) = Xi^T psi(s_i, a_i)
         data = self._data
-        mu = monte_carlo_state_mu(self.buffer, _features(self.state_features, data.observations, data.actions).numpy(),
-                                  self.gamma)
+        mu = monte_carlo_state_mu(
+            self.buffer, _features(self.state_features, data.observations, data.actions).numpy(), self.gamma
+        )
         psi = _features(self.feature_map, data.observations, data.actions).numpy()
         # Xi = argmin ||Psi Xi - M||^2 + reg ||Xi||^2: a Monte-Carlo regression giving mu_E(s, a) at any (s, a)
         xi = np.linalg.solve(psi.T @ psi + self.reg * np.eye(psi.shape[1]), psi.T @ mu)
@@ -230,7 +233,12 @@ class SCIRL:
         mu, self.xi = self._expert_mu()
         table = self._table(mu)
         self.theta, self.history = structured_hinge_descent(
-            table, self._data.actions.numpy(), self.learning_rate, self.n_iterations, self.l2, self.batch_size,
+            table,
+            self._data.actions.numpy(),
+            self.learning_rate,
+            self.n_iterations,
+            self.l2,
+            self.batch_size,
             self.seed,
         )
         scores = table @ self.theta
@@ -250,8 +258,9 @@ class SCIRL:
     def mu_all(self, observations: np.ndarray) -> np.ndarray:
         """(B, A, k) ``mu_E(s, a) = Xi^T psi(s, a)`` at raw observations."""
         self._fitted()
-        return self._mu_all_flat(obs_array_to_tensor(np.asarray(observations), self.buffer.observation_space,
-                                                     th.device("cpu")))
+        return self._mu_all_flat(
+            obs_array_to_tensor(np.asarray(observations), self.buffer.observation_space, th.device("cpu"))
+        )
 
     def classifier_scores(self, observations: np.ndarray) -> np.ndarray:
         """(B, A) classifier scores ``theta . mu_E(s, a)``."""

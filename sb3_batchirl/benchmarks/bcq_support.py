@@ -32,23 +32,38 @@ def mask_width(env_id: str, n_trajectories: int, threshold: float, seed: int) ->
     model.learn(1)  # the first training fits the behaviour network (behaviour_steps minibatches), then one Q step
     allowed = model.allowed_actions(val.flat()["observations"])
     kept = allowed.sum(axis=1)
-    return {"env": env_id, "n_trajectories": n_trajectories, "threshold": threshold, "seed": seed,
-            "states": len(kept), "one_action": float(np.mean(kept == 1)), "mean_kept": float(kept.mean()),
-            "n_actions": int(allowed.shape[1])}  # fmt: skip
+    return {
+        "env": env_id,
+        "n_trajectories": n_trajectories,
+        "threshold": threshold,
+        "seed": seed,
+        "states": len(kept),
+        "one_action": float(np.mean(kept == 1)),
+        "mean_kept": float(kept.mean()),
+        "n_actions": int(allowed.shape[1]),
+    }
 
 
 def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     """Entry point: prints one line per (env, size, threshold), the mean over seeds, and writes the rows as JSON."""
-    parser = argparse.ArgumentParser(prog="python -m sb3_batchirl.benchmarks.bcq_support", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    parser = argparse.ArgumentParser(
+        prog="python -m sb3_batchirl.benchmarks.bcq_support",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--envs", nargs="+", default=["CartPole-v1", "MountainCar-v0", "Acrobot-v1"])
     parser.add_argument("--n-trajectories", type=int, nargs="+", default=[1, 10])
     parser.add_argument("--thresholds", type=float, nargs="+", default=[0.3, DEFAULT_BCQ_THRESHOLD])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--out", default="results/bcq_support.json")
     args = parser.parse_args(argv)
-    rows = [mask_width(env, n, thr, seed) for env in args.envs for n in args.n_trajectories
-            for thr in args.thresholds for seed in args.seeds]  # fmt: skip
+    rows = [
+        mask_width(env, n, thr, seed)
+        for env in args.envs
+        for n in args.n_trajectories
+        for thr in args.thresholds
+        for seed in args.seeds
+    ]
     print(f"{'env':<16}{'trajectories':>13}{'threshold':>10}{'one action kept':>17}{'actions kept':>14}")
     for env in args.envs:
         for n in args.n_trajectories:

@@ -49,16 +49,31 @@ SPLIT = (0.6, 0.2, 0.2)
 INNER_VALIDATION = SPLIT[1] / (SPLIT[0] + SPLIT[1])  # share of the methods' 80 % that is the validation 20 %
 ENV_ID = "ICU-Sepsis"  # names the runs; the baselines' TRIL features need no env-specific basis
 BASELINE_FEATURES = "tril"
-LABELS = {"batchirl": "BatchIRL (TRIL+DSFN)", "lstd_mu": "LSTD-mu", "scirl": "SCIRL", "tril": "TRIL",
-          "il": "IL unregularised", "random": "random"}  # fmt: skip
+LABELS = {
+    "batchirl": "BatchIRL (TRIL+DSFN)",
+    "lstd_mu": "LSTD-mu",
+    "scirl": "SCIRL",
+    "tril": "TRIL",
+    "il": "IL unregularised",
+    "random": "random",
+}
 #: Table 1 of the paper (MIMIC-III, %): (top-1 mean, s.e.), (top-3 mean, s.e.).
-PAPER_TABLE1 = {"batchirl": ((79, 5), (90, 3)), "lstd_mu": ((39, 4), (69, 3)), "scirl": ((36, 5), (61, 4)),
-                "tril": ((80, 2), (91, 1)), "il": ((29, 5), (58, 4)), "random": ((20, 1), (49, 6))}  # fmt: skip
+PAPER_TABLE1 = {
+    "batchirl": ((79, 5), (90, 3)),
+    "lstd_mu": ((39, 4), (69, 3)),
+    "scirl": ((36, 5), (61, 4)),
+    "tril": ((80, 2), (91, 1)),
+    "il": ((29, 5), (58, 4)),
+    "random": ((20, 1), (49, 6)),
+}
 QUICK = {"n_trajectories": 200, "seeds": [0]}
 QUICK_OVERRIDES: dict[str, Any] = {
-    "n_iterations": 1, "solver_steps": 50, "tril_kwargs": {"max_steps": 100, "eval_interval": 50},
-    "estimator_kwargs": {"max_steps": 100, "eval_interval": 50}, "scirl": {"n_iterations": 50},
-}  # fmt: skip
+    "n_iterations": 1,
+    "solver_steps": 50,
+    "tril_kwargs": {"max_steps": 100, "eval_interval": 50},
+    "estimator_kwargs": {"max_steps": 100, "eval_interval": 50},
+    "scirl": {"n_iterations": 50},
+}
 
 
 @dataclass(frozen=True)
@@ -151,8 +166,11 @@ def evaluate(policy: Any, test: DemonstrationBuffer, seed: int, drop_leaky: bool
     flat = test.flat()
     scores = action_scores(policy, flat["observations"], sepsis.N_BINS, seed)
     survival = sepsis.survival_rate(sepsis.load_sepsis_model(), _vaso_policy(policy), drop_leaky=drop_leaky)
-    return {"top1": top_k_accuracy(scores, flat["actions"], 1), "top3": top_k_accuracy(scores, flat["actions"], 3),
-            "survival": survival}  # fmt: skip
+    return {
+        "top1": top_k_accuracy(scores, flat["actions"], 1),
+        "top3": top_k_accuracy(scores, flat["actions"], 3),
+        "survival": survival,
+    }
 
 
 def run_job(job: ClinicalJob) -> dict[str, Any]:
@@ -185,10 +203,15 @@ def seed_references(buffer: DemonstrationBuffer, seed: int) -> dict[str, float]:
     counts = np.bincount(train.flat()["actions"], minlength=sepsis.N_BINS)
     frequent = np.argsort(-counts, kind="stable")
     actions = test.flat()["actions"]
-    return {"seed": seed, "ceiling_top1": ceiling["top1_hits"], "ceiling_top3": ceiling["top3_hits"],
-            "frequent_top1": float(np.mean(actions == frequent[0])),
-            "frequent_top3": float(np.mean(np.isin(actions, frequent[:3]))),
-            "test_trajectories": test.n_trajectories, "test_transitions": test.n_transitions}  # fmt: skip
+    return {
+        "seed": seed,
+        "ceiling_top1": ceiling["top1_hits"],
+        "ceiling_top3": ceiling["top3_hits"],
+        "frequent_top1": float(np.mean(actions == frequent[0])),
+        "frequent_top3": float(np.mean(np.isin(actions, frequent[:3]))),
+        "test_trajectories": test.n_trajectories,
+        "test_transitions": test.n_transitions,
+    }
 
 
 def references(buffer: DemonstrationBuffer, seeds: Sequence[int]) -> dict[str, Any]:
@@ -226,12 +249,15 @@ def markdown_table(summary: dict[str, dict[str, Any]], refs: dict[str, Any]) -> 
     lines = ["| method | top-1 (%) | top-3 (%) | survival | train s | paper top-1 / top-3 (%) |", "|---" * 6 + "|"]
     for method, e in summary.items():
         (p1, s1), (p3, s3) = PAPER_TABLE1[method]
-        lines.append(f"| {LABELS[method]} | {_cell(e['top1'], e['top1_se'])} | {_cell(e['top3'], e['top3_se'])} | "
-                     f"{_cell(e['survival'], e['survival_se'], 1.0, 3)} | {_cell(e['train_seconds'], None, 1.0, 0)} | "
-                     f"{p1}±{s1} / {p3}±{s3} |")  # fmt: skip
+        lines.append(
+            f"| {LABELS[method]} | {_cell(e['top1'], e['top1_se'])} | {_cell(e['top3'], e['top3_se'])} | "
+            f"{_cell(e['survival'], e['survival_se'], 1.0, 3)} | {_cell(e['train_seconds'], None, 1.0, 0)} | "
+            f"{p1}±{s1} / {p3}±{s3} |"
+        )
     per_seed, exact = refs["per_seed"], refs["ceiling_exact"]
-    stats = {k: mean_se([r[k] for r in per_seed]) for k in ("ceiling_top1", "ceiling_top3", "frequent_top1",
-                                                              "frequent_top3")}  # fmt: skip
+    stats = {
+        k: mean_se([r[k] for r in per_seed]) for k in ("ceiling_top1", "ceiling_top3", "frequent_top1", "frequent_top3")
+    }
     lines += [
         f"| ceiling: clinicians' p(v\\|s,f), exact | {_cell(exact['top1'], None)} | {_cell(exact['top3'], None)} | "
         f"{refs['clinician_survival']:.3f} (clinicians) | | |",
@@ -245,16 +271,24 @@ def markdown_table(summary: dict[str, dict[str, Any]], refs: dict[str, Any]) -> 
 
 def build_parser() -> argparse.ArgumentParser:
     """The runner's command line."""
-    parser = argparse.ArgumentParser(prog="python -m sb3_batchirl.benchmarks.clinical", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    parser = argparse.ArgumentParser(
+        prog="python -m sb3_batchirl.benchmarks.clinical",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--seeds", type=int, nargs="+", default=None, help="split/training seeds (default 0 1 2)")
     parser.add_argument("--n-trajectories", type=int, default=None, help="patients in the cohort (default 10000)")
     parser.add_argument("--data-seed", type=int, default=0, help="seeds the cohort's rollouts (shared by all seeds)")
     parser.add_argument("--jitter", type=float, default=0.0, help="std of Gaussian noise on the centroid features")
     parser.add_argument("--drop-leaky", action="store_true", help="drop max_dose_vaso and input_4hourly")
     parser.add_argument("--methods", nargs="+", choices=METHOD_NAMES, default=list(METHOD_NAMES))
-    parser.add_argument("--set", nargs="*", default=[], metavar="KEY:VALUE",
-                        help="BatchIRL overrides (dotted keys nest); METHOD.key:value reaches one method")  # fmt: skip
+    parser.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="KEY:VALUE",
+        help="BatchIRL overrides (dotted keys nest); METHOD.key:value reaches one method",
+    )
     parser.add_argument("--workers", type=int, default=1, help="parallel (method, seed) runs")
     parser.add_argument("--reward-bins", type=int, default=10, help="quantile bins of the Fig. 4 curves")
     parser.add_argument("--quick", action="store_true", help="smoke run: 200 patients, seed 0, tiny budgets")
@@ -271,20 +305,33 @@ def _settings(args: argparse.Namespace) -> dict[str, Any]:
     if args.workers < 1 or args.reward_bins < 2:
         raise SystemExit("error: --workers must be >= 1 and --reward-bins >= 2")
     n = args.n_trajectories or (QUICK["n_trajectories"] if args.quick else 10_000)
-    return {"seeds": args.seeds if args.seeds is not None else (QUICK["seeds"] if args.quick else [0, 1, 2]),
-            "methods": args.methods, "overrides": {**overrides, "validation_fraction": INNER_VALIDATION},
-            "data": {"n_trajectories": n, "data_seed": args.data_seed, "jitter": args.jitter,
-                     "drop_leaky": args.drop_leaky},
-            "split": list(SPLIT), "baseline_features": BASELINE_FEATURES, "quick": args.quick,
-            "reward_bins": args.reward_bins, "workers": args.workers}  # fmt: skip
+    return {
+        "seeds": args.seeds if args.seeds is not None else (QUICK["seeds"] if args.quick else [0, 1, 2]),
+        "methods": args.methods,
+        "overrides": {**overrides, "validation_fraction": INNER_VALIDATION},
+        "data": {
+            "n_trajectories": n,
+            "data_seed": args.data_seed,
+            "jitter": args.jitter,
+            "drop_leaky": args.drop_leaky,
+        },
+        "split": list(SPLIT),
+        "baseline_features": BASELINE_FEATURES,
+        "quick": args.quick,
+        "reward_bins": args.reward_bins,
+        "workers": args.workers,
+    }
 
 
 def execute(jobs: Sequence[ClinicalJob], workers: int) -> list[dict[str, Any]]:
     """Run the jobs in this process (``workers == 1``) or a spawned process pool; print a line per finished run."""
 
     def report(row: dict[str, Any]) -> dict[str, Any]:
-        result = (f"top-1 {row['top1']:.3f}, top-3 {row['top3']:.3f}, survival {row['survival']:.3f}"
-                  if row["status"] == "ok" else f"FAILED {row['error']}")  # fmt: skip
+        result = (
+            f"top-1 {row['top1']:.3f}, top-3 {row['top3']:.3f}, survival {row['survival']:.3f}"
+            if row["status"] == "ok"
+            else f"FAILED {row['error']}"
+        )
         print(f"{row['method']} seed {row['seed']}: {result}, {row['seconds']:.1f}s", flush=True)
         return row
 
@@ -307,8 +354,13 @@ def main(argv: list[str] | None = None) -> None:
     th.set_num_threads(1)
     settings = _settings(args)
     out = Path(args.out or ("results/clinical_quick" if args.quick else "results/clinical"))
-    jobs = [ClinicalJob(m, s, method_config(m, settings["overrides"], BASELINE_FEATURES), settings["data"],
-                        args.reward_bins) for m in settings["methods"] for s in settings["seeds"]]  # fmt: skip
+    jobs = [
+        ClinicalJob(
+            m, s, method_config(m, settings["overrides"], BASELINE_FEATURES), settings["data"], args.reward_bins
+        )
+        for m in settings["methods"]
+        for s in settings["seeds"]
+    ]
     rows = sorted(execute(jobs, args.workers), key=lambda r: (settings["methods"].index(r["method"]), r["seed"]))
     refs = references(cohort(**settings["data"]), settings["seeds"])
     summary = summarise(rows, settings["methods"])
@@ -316,8 +368,14 @@ def main(argv: list[str] | None = None) -> None:
     sentence, table = reward_sentence(curves), markdown_table(summary, refs)
     out.mkdir(parents=True, exist_ok=True)
     (out / "table.md").write_text(table + "\n" + sentence + "\n")
-    payload = {"settings": settings, "summary": summary, "references": refs, "reward_sentence": sentence,
-               "runs": rows, "versions": versions()}  # fmt: skip
+    payload = {
+        "settings": settings,
+        "summary": summary,
+        "references": refs,
+        "reward_sentence": sentence,
+        "runs": rows,
+        "versions": versions(),
+    }
     (out / "clinical.json").write_text(json.dumps(payload, indent=1) + "\n")
     written = [out / "clinical.json", out / "table.md"]
     try:

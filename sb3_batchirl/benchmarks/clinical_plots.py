@@ -24,8 +24,12 @@ import numpy as np
 __all__ = ["HIGH_DOSE", "NO_VASOPRESSOR", "REWARD_FEATURES", "plot_reward_curves", "reward_curves", "reward_sentence"]
 
 #: Fig. 4's features (platelets, blood pressure, heart rate), by their ``SEPSIS_FEATURES`` names.
-REWARD_FEATURES = {"Platelets_count": "platelet count", "MeanBP": "mean blood pressure",
-                   "SysBP": "systolic blood pressure", "HR": "heart rate"}  # fmt: skip
+REWARD_FEATURES = {
+    "Platelets_count": "platelet count",
+    "MeanBP": "mean blood pressure",
+    "SysBP": "systolic blood pressure",
+    "HR": "heart rate",
+}
 NO_VASOPRESSOR, HIGH_DOSE = 0, 4  # vasopressor bins: none and the top quartile of nonzero doses
 _TREND = 0.3  # |correlation| below this across bins is reported as no clear trend
 _CONSTANT = 1e-3  # a margin varying less than this share of the rewards' range across bins counts as constant
@@ -104,8 +108,10 @@ def _margin_clause(runs: Sequence[dict[str, dict[str, list[float]]]], name: str,
     corr = _correlation(mean["centre"], gap)
     signs = [np.sign(_correlation(r[name]["centre"], np.subtract(r[name]["high"], r[name]["none"]))) for r in runs]
     agree = sum(s == np.sign(corr) for s in signs) if np.isfinite(corr) else 0
-    return (f" and its margin over no vasopressor {_trend(corr)}, {agree}/{len(runs)} seeds with that sign; in the "
-            f"lowest bin a high dose scores {'above' if gap[0] > 0 else 'below'} no vasopressor")  # fmt: skip
+    return (
+        f" and its margin over no vasopressor {_trend(corr)}, {agree}/{len(runs)} seeds with that sign; in the "
+        f"lowest bin a high dose scores {'above' if gap[0] > 0 else 'below'} no vasopressor"
+    )
 
 
 def reward_sentence(runs: Sequence[dict[str, dict[str, list[float]]]]) -> str:
@@ -131,14 +137,18 @@ def reward_sentence(runs: Sequence[dict[str, dict[str, list[float]]]]) -> str:
         else:
             text += _margin_clause(runs, name, mean)
         parts.append(text)
-    out = ("Learned BatchIRL reward averaged over binned test patients (in brackets: correlation with the feature "
-           "across bins): " + "; ".join(parts) + ".")  # fmt: skip
+    out = (
+        "Learned BatchIRL reward averaged over binned test patients (in brackets: correlation with the feature "
+        "across bins): " + "; ".join(parts) + "."
+    )
     if constant_gaps:
         g = float(np.mean(constant_gaps))
-        out += (f" The high-dose reward minus the no-vasopressor reward is the same in every bin ({g:+.4f}): "
-                "phi(s, a) = [phi(s), onehot(a)] makes the reward additive in state and action, so it prefers "
-                f"{'a high dose' if g > 0 else 'no vasopressor'} by one margin for every patient and cannot say "
-                "for whom a high dose is better.")  # fmt: skip
+        out += (
+            f" The high-dose reward minus the no-vasopressor reward is the same in every bin ({g:+.4f}): "
+            "phi(s, a) = [phi(s), onehot(a)] makes the reward additive in state and action, so it prefers "
+            f"{'a high dose' if g > 0 else 'no vasopressor'} by one margin for every patient and cannot say "
+            "for whom a high dose is better."
+        )
     return out
 
 
@@ -156,13 +166,23 @@ def plot_reward_curves(runs: Sequence[dict[str, dict[str, list[float]]]], path: 
     fig = Figure(figsize=(3.6 * max(len(names), 1), 3.4), layout="constrained")
     axes = fig.subplots(1, max(len(names), 1), squeeze=False, sharey=True)[0]
     for ax, name in zip(axes, names):
-        for key, action, colour, style in (("none", NO_VASOPRESSOR, "tab:blue", "-"),
-                                           ("high", HIGH_DOSE, "tab:red", "--")):  # fmt: skip
+        for key, action, colour, style in (
+            ("none", NO_VASOPRESSOR, "tab:blue", "-"),
+            ("high", HIGH_DOSE, "tab:red", "--"),
+        ):
             for run in runs if len(runs) > 1 else []:
                 ax.plot(run[name]["centre"], run[name][key], style, color=colour, alpha=0.3, linewidth=0.8)
             mean = _mean_curve(runs, name)
-            ax.plot(mean["centre"], mean[key], style, color=colour, marker="o", markersize=3, linewidth=2,
-                    label=f"vasopressor bin {action}")  # fmt: skip
+            ax.plot(
+                mean["centre"],
+                mean[key],
+                style,
+                color=colour,
+                marker="o",
+                markersize=3,
+                linewidth=2,
+                label=f"vasopressor bin {action}",
+            )
         ax.set_title(REWARD_FEATURES[name])
         ax.set_xlabel(f"{name} (standardised, bin mean)")
     axes[0].set_ylabel("learned reward $R_w(s, a)$")

@@ -107,9 +107,14 @@ def ground_truth(
     truth = {}
     for name, (policy, stochastic) in policies.items():
         runs = rollout_feature_sums(
-            policy, args.env, phi, args.gamma, start_states=starts, n_episodes=args.mc_episodes if stochastic else 1,
+            policy,
+            args.env,
+            phi,
+            args.gamma,
+            start_states=starts,
+            n_episodes=args.mc_episodes if stochastic else 1,
             seed=args.seed,
-        )  # fmt: skip
+        )
         survived = ~runs.terminated
         truth[name] = {
             "mu": runs.sums.mean(axis=0),
@@ -135,23 +140,44 @@ def score(mu: np.ndarray, truth: dict[str, Any], mu_expert: np.ndarray) -> dict[
     }
 
 
-def run_mode(mode: str, train: DemonstrationBuffer, val: DemonstrationBuffer, phi: StateActionFeatures, policies: dict,
-             truth: dict, mu_expert: np.ndarray, args: argparse.Namespace) -> list[dict[str, Any]]:  # fmt: skip
+def run_mode(
+    mode: str,
+    train: DemonstrationBuffer,
+    val: DemonstrationBuffer,
+    phi: StateActionFeatures,
+    policies: dict,
+    truth: dict,
+    mu_expert: np.ndarray,
+    args: argparse.Namespace,
+) -> list[dict[str, Any]]:
     """Cold evaluations of every policy, then one warm-started pass over the same list."""
     rows = []
 
     def make() -> DSFN:
-        return DSFN(train, phi, gamma=args.gamma, validation_buffer=val, mode=mode, max_steps=args.max_steps,
-                    seed=args.seed, num_threads=args.threads)  # fmt: skip
+        return DSFN(
+            train,
+            phi,
+            gamma=args.gamma,
+            validation_buffer=val,
+            mode=mode,
+            max_steps=args.max_steps,
+            seed=args.seed,
+            num_threads=args.threads,
+        )
 
     warm = make()
     for label, dsfn_for in (("cold", make), ("warm", lambda: warm)):
         for name, (policy, _) in policies.items():
             result = dsfn_for().evaluate(policy, warm_start=True)
             row = {"policy": name, "mode": f"{mode}/{label}", **score(result.mu, truth[name], mu_expert)}
-            row.update(steps=result.n_steps, seconds=result.train_seconds, converged=result.converged,
-                       off_support=result.off_support_mass, clipped=result.clipped_fraction,
-                       **{"steps/s": result.n_steps / max(result.train_seconds, 1e-9)})  # fmt: skip
+            row.update(
+                steps=result.n_steps,
+                seconds=result.train_seconds,
+                converged=result.converged,
+                off_support=result.off_support_mass,
+                clipped=result.clipped_fraction,
+                **{"steps/s": result.n_steps / max(result.train_seconds, 1e-9)},
+            )
             rows.append(row)
             print(format_row(row), flush=True)
     return rows
@@ -202,22 +228,42 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     truth = ground_truth(policies, args, phi, starts)
     mu_e = expert_feature_expectations(train, phi, args.gamma)
     mu_e_check = float(np.linalg.norm(mu_e - truth["expert"]["mu"]) / np.linalg.norm(truth["expert"]["mu"]))
-    print(f"{args.env}: {args.n_trajectories} trajectories ({train.n_trajectories} train), d={phi.dim}; "
-          f"mu_E (data) vs Monte Carlo: rel. error {mu_e_check:.2e}")  # fmt: skip
+    print(
+        f"{args.env}: {args.n_trajectories} trajectories ({train.n_trajectories} train), d={phi.dim}; "
+        f"mu_E (data) vs Monte Carlo: rel. error {mu_e_check:.2e}"
+    )
     print(" | ".join(f"{c:>12s}" for c in COLUMNS))
-    rows = [{"policy": name, "mode": "mu_E (trivial)", **score(mu_e, truth[name], mu_e), "steps": 0, "seconds": 0.0,
-             "steps/s": 0.0} for name in policies]  # fmt: skip
+    rows = [
+        {
+            "policy": name,
+            "mode": "mu_E (trivial)",
+            **score(mu_e, truth[name], mu_e),
+            "steps": 0,
+            "seconds": 0.0,
+            "steps/s": 0.0,
+        }
+        for name in policies
+    ]
     for row in rows:
         print(format_row(row))
     for mode in args.modes.split(","):
         rows += run_mode(mode, train, val, phi, policies, truth, mu_e, args)
     report = {
-        "env": args.env, "n_trajectories": args.n_trajectories, "gamma": args.gamma, "seed": args.seed,
-        "feature_dim": phi.dim, "mu_e_vs_mc": mu_e_check, "rows": rows, "seconds": time.perf_counter() - began,
-        "load_average": os.getloadavg(), "threads": args.threads,
-        "truth": {k: {"mu": v["mu"].tolist(), "mu_surv": v["mu_surv"].tolist(), "term": v["term"],
-                      "episodes": v["episodes"]} for k, v in truth.items()},
-    }  # fmt: skip
+        "env": args.env,
+        "n_trajectories": args.n_trajectories,
+        "gamma": args.gamma,
+        "seed": args.seed,
+        "feature_dim": phi.dim,
+        "mu_e_vs_mc": mu_e_check,
+        "rows": rows,
+        "seconds": time.perf_counter() - began,
+        "load_average": os.getloadavg(),
+        "threads": args.threads,
+        "truth": {
+            k: {"mu": v["mu"].tolist(), "mu_surv": v["mu_surv"].tolist(), "term": v["term"], "episodes": v["episodes"]}
+            for k, v in truth.items()
+        },
+    }
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(_no_nan(report), indent=2))

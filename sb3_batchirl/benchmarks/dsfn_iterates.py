@@ -68,20 +68,30 @@ def run(env_id: str, seed: int, n_trajectories: int) -> dict[str, Any]:
     from sb3_batchirl.irl.batch_irl import BatchIRL
 
     th.set_num_threads(1)
-    model = BatchIRL("MlpPolicy", load_demonstrations(env_id).subsample(n_trajectories, seed=seed), seed=seed,
-                     device="cpu").learn()  # fmt: skip
+    model = BatchIRL(
+        "MlpPolicy", load_demonstrations(env_id).subsample(n_trajectories, seed=seed), seed=seed, device="cpu"
+    ).learn()
     train, fm = model._train, model._feature_map
     assert fm is not None  # learn() built it
     starts = train.flat()["observations"][train.traj_starts]
     policies: dict[str, Any] = {"expert": load_expert(env_id)}
     policies.update({f"iterate_{i}": model.iterate_policy(i) for i in range(len(model.history))})
-    rollouts = {name: rollout_feature_sums(p, env_id, fm, model.gamma, start_states=starts, seed=seed)
-                for name, p in policies.items()}  # fmt: skip
+    rollouts = {
+        name: rollout_feature_sums(p, env_id, fm, model.gamma, start_states=starts, seed=seed)
+        for name, p in policies.items()
+    }
     errors: dict[str, dict[str, float]] = {}
     per_start: dict[str, list[float]] = {}
     for variant in VARIANTS:
-        dsfn = DSFN(train, fm, gamma=model.gamma, validation_buffer=model._val, seed=seed, device="cpu",
-                    **_variant_kwargs(variant, model, env_id))  # fmt: skip
+        dsfn = DSFN(
+            train,
+            fm,
+            gamma=model.gamma,
+            validation_buffer=model._val,
+            seed=seed,
+            device="cpu",
+            **_variant_kwargs(variant, model, env_id),
+        )
         errors[variant] = {}
         for name, policy in policies.items():
             mu = dsfn.evaluate(policy, warm_start=True).mu
@@ -92,11 +102,16 @@ def run(env_id: str, seed: int, n_trajectories: int) -> dict[str, Any]:
                 per_start[name] = _relative(estimate, rollouts[name].sums).tolist()
     worst = max((k for k in policies if k != "expert"), key=lambda k: errors["data"][k])
     return {
-        "env": env_id, "seed": seed, "n_trajectories": n_trajectories, "errors": errors, "worst": worst,
-        "worst_per_start": per_start[worst], "worst_sim_lengths": rollouts[worst].lengths.tolist(),
+        "env": env_id,
+        "seed": seed,
+        "n_trajectories": n_trajectories,
+        "errors": errors,
+        "worst": worst,
+        "worst_per_start": per_start[worst],
+        "worst_sim_lengths": rollouts[worst].lengths.tolist(),
         "worst_sim_terminated": rollouts[worst].terminated.tolist(),
         "data_lengths": train.trajectory_lengths().tolist(),
-    }  # fmt: skip
+    }
 
 
 def print_report(row: dict[str, Any]) -> None:

@@ -38,12 +38,32 @@ DEFAULT_SEEDS = (0, 1, 2, 3, 4)
 EVAL_SEED_OFFSET = 10_000  # scoring episodes start from seed + this: never a training seed, same for every method
 QUICK = {"seeds": [0, 1], "sizes": [1, 10]}
 QUICK_OVERRIDES: dict[str, Any] = {
-    "n_iterations": 2, "solver_steps": 200, "tril_kwargs": {"max_steps": 400, "eval_interval": 100},
-    "estimator_kwargs": {"max_steps": 200, "eval_interval": 100}, "scirl": {"n_iterations": 200},
-}  # fmt: skip
-FIELDS = ("env", "n_trajectories", "method", "seed", "config_hash", "status", "return_mean", "return_std",
-          "episodes", "score", "expert_return", "random_return", "seconds", "error", "info", "config", "versions",
-          "finished_at")  # fmt: skip
+    "n_iterations": 2,
+    "solver_steps": 200,
+    "tril_kwargs": {"max_steps": 400, "eval_interval": 100},
+    "estimator_kwargs": {"max_steps": 200, "eval_interval": 100},
+    "scirl": {"n_iterations": 200},
+}
+FIELDS = (
+    "env",
+    "n_trajectories",
+    "method",
+    "seed",
+    "config_hash",
+    "status",
+    "return_mean",
+    "return_std",
+    "episodes",
+    "score",
+    "expert_return",
+    "random_return",
+    "seconds",
+    "error",
+    "info",
+    "config",
+    "versions",
+    "finished_at",
+)
 
 
 @dataclass(frozen=True)
@@ -82,10 +102,16 @@ def config_hash(config: dict[str, Any]) -> str:
 
 
 def build_jobs(
-    envs: Sequence[str], sizes: Sequence[int], methods: Sequence[str], seeds: Sequence[int],
-    overrides: dict[str, Any], baseline_features: str, episodes: int, out: str | Path,
+    envs: Sequence[str],
+    sizes: Sequence[int],
+    methods: Sequence[str],
+    seeds: Sequence[int],
+    overrides: dict[str, Any],
+    baseline_features: str,
+    episodes: int,
+    out: str | Path,
     refs: dict[str, tuple[float, float]] | None = None,
-) -> list[Job]:  # fmt: skip
+) -> list[Job]:
     """Every run of the grid, in env, size, method, seed order.
 
     :param overrides: parsed ``--set`` overrides (see :func:`~sb3_batchirl.benchmarks.methods.method_config`)
@@ -99,8 +125,11 @@ def build_jobs(
         for n in sizes:
             path = None if n <= registry.BUNDLED_TRAJECTORIES else str(registry.generated_path(out, env_id, n))
             for method in methods:
-                cfg = {"method": method_config(method, overrides, baseline_features), "episodes": episodes,
-                       "data": registry.data_source(n)}  # fmt: skip
+                cfg = {
+                    "method": method_config(method, overrides, baseline_features),
+                    "episodes": episodes,
+                    "data": registry.data_source(n),
+                }
                 ref = (refs or {}).get(env_id, (float("nan"), float("nan")))
                 jobs += [Job(env_id, n, method, s, cfg, ref, path) for s in seeds]
     return jobs
@@ -183,10 +212,17 @@ def run_job(job: Job) -> dict[str, Any]:
     began = time.perf_counter()
     expert, random = job.reference
     row: dict[str, Any] = {
-        "env": job.env_id, "n_trajectories": job.n_trajectories, "method": job.method, "seed": job.seed,
-        "config_hash": config_hash(job.config), "episodes": job.config["episodes"], "expert_return": expert,
-        "random_return": random, "config": job.config, "versions": registry.versions(),
-    }  # fmt: skip
+        "env": job.env_id,
+        "n_trajectories": job.n_trajectories,
+        "method": job.method,
+        "seed": job.seed,
+        "config_hash": config_hash(job.config),
+        "episodes": job.config["episodes"],
+        "expert_return": expert,
+        "random_return": random,
+        "config": job.config,
+        "versions": registry.versions(),
+    }
     try:
         with _single_thread():
             buffer = load_demonstrations(job.data_path or job.env_id).subsample(job.n_trajectories, seed=job.seed)
@@ -206,8 +242,10 @@ def require_ray() -> Any:
     try:
         import ray
     except ImportError as err:
-        raise RuntimeError("--backend ray needs Ray, which is not installed: `pip install 'ray>=2.9'` "
-                           "(or use the default local process pool, --backend local)") from err  # fmt: skip
+        raise RuntimeError(
+            "--backend ray needs Ray, which is not installed: `pip install 'ray>=2.9'` "
+            "(or use the default local process pool, --backend local)"
+        ) from err
     return ray
 
 
@@ -255,17 +293,29 @@ def execute(jobs: Sequence[Job], backend: str, workers: int, on_row: Callable[[d
 
 def build_parser() -> argparse.ArgumentParser:
     """The runner's command line."""
-    parser = argparse.ArgumentParser(prog="python -m sb3_batchirl.benchmarks.grid", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    parser = argparse.ArgumentParser(
+        prog="python -m sb3_batchirl.benchmarks.grid",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--envs", nargs="+", default=list(DEFAULT_ENVS))
     parser.add_argument("--sizes", type=int, nargs="+", default=None, help="|D_e| values (default 1 10 100 1000)")
     parser.add_argument("--methods", nargs="+", choices=METHOD_NAMES, default=list(METHOD_NAMES))
     parser.add_argument("--seeds", type=int, nargs="+", default=None, help="default 0 1 2 3 4")
     parser.add_argument("--episodes", type=int, default=20, help="scoring episodes per run (the protocol: >= 20)")
-    parser.add_argument("--baseline-features", choices=BASELINE_FEATURES, default="handmade",
-                        help="features of lstd_mu and scirl: the paper's hand-made ones or TRIL's")  # fmt: skip
-    parser.add_argument("--set", nargs="*", default=[], metavar="KEY:VALUE",
-                        help="BatchIRL overrides (dotted keys nest); METHOD.key:value reaches one method")  # fmt: skip
+    parser.add_argument(
+        "--baseline-features",
+        choices=BASELINE_FEATURES,
+        default="handmade",
+        help="features of lstd_mu and scirl: the paper's hand-made ones or TRIL's",
+    )
+    parser.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="KEY:VALUE",
+        help="BatchIRL overrides (dotted keys nest); METHOD.key:value reaches one method",
+    )
     parser.add_argument("--quick", action="store_true", help="smoke run: seeds 0 1, sizes 1 10, tiny budgets")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--backend", choices=("local", "ray"), default="local")
@@ -293,8 +343,17 @@ def main(argv: list[str] | None = None) -> None:
     seeds = args.seeds if args.seeds is not None else (QUICK["seeds"] if args.quick else list(DEFAULT_SEEDS))
     overrides = registry.deep_merge(QUICK_OVERRIDES if args.quick else {}, parse_overrides(args.set))
     out = Path(args.out or ("results/grid_quick" if args.quick else "results/grid"))
-    jobs = build_jobs(args.envs, sizes, args.methods, seeds, overrides, args.baseline_features, args.episodes, out,
-                      registry.env_references(args.envs))  # fmt: skip
+    jobs = build_jobs(
+        args.envs,
+        sizes,
+        args.methods,
+        seeds,
+        overrides,
+        args.baseline_features,
+        args.episodes,
+        out,
+        registry.env_references(args.envs),
+    )
     todo = pending_jobs(jobs, read_rows(out / "runs.csv"), args.retry_failed)
     print(f"{len(jobs)} runs in the grid, {len(jobs) - len(todo)} already in {out / 'runs.csv'}, {len(todo)} to do")
     registry.ensure_data({(job.env_id, job.n_trajectories, job.data_path) for job in todo if job.data_path})
@@ -304,14 +363,28 @@ def main(argv: list[str] | None = None) -> None:
         nonlocal finished
         finished += 1
         append_row(out / "runs.csv", row)
-        result = (f"return {row['return_mean']:.1f} (score {row['score']:.2f})" if row["status"] == "ok"
-                  else f"FAILED {row['error']}")  # fmt: skip
-        print(f"[{finished}/{len(todo)}] {row['env']} |D_e|={row['n_trajectories']} {row['method']} "
-              f"seed {row['seed']}: {result}, {row['seconds']:.1f}s", flush=True)  # fmt: skip
+        result = (
+            f"return {row['return_mean']:.1f} (score {row['score']:.2f})"
+            if row["status"] == "ok"
+            else f"FAILED {row['error']}"
+        )
+        print(
+            f"[{finished}/{len(todo)}] {row['env']} |D_e|={row['n_trajectories']} {row['method']} "
+            f"seed {row['seed']}: {result}, {row['seconds']:.1f}s",
+            flush=True,
+        )
 
     execute(todo, args.backend, args.workers, on_row)
-    settings = {"envs": args.envs, "sizes": sizes, "methods": args.methods, "seeds": seeds, "episodes": args.episodes,
-                "baseline_features": args.baseline_features, "overrides": overrides, "quick": args.quick}  # fmt: skip
+    settings = {
+        "envs": args.envs,
+        "sizes": sizes,
+        "methods": args.methods,
+        "seeds": seeds,
+        "episodes": args.episodes,
+        "baseline_features": args.baseline_features,
+        "overrides": overrides,
+        "quick": args.quick,
+    }
     table = write_reports(out, grid_rows(jobs, read_rows(out / "runs.csv")), args.methods, settings)
     print(table)
     print(f"wrote {out / 'runs.csv'}, {out / 'table.md'}, {out / 'summary.json'} and {out / 'fig3.png'}")

@@ -137,11 +137,14 @@ def method_config(method: str, overrides: dict[str, Any], baseline_features: str
         kwargs = {k: v for k, v in shared.items() if k != "estimator_kwargs"}
         return {"batchirl_kwargs": deep_merge(kwargs, {"estimator": "lstd_mu", "features": baseline_features, **own})}
     config = {
-        "features": baseline_features, "scirl_kwargs": dict(own), "validation_fraction": fraction,
+        "features": baseline_features,
+        "scirl_kwargs": dict(own),
+        "validation_fraction": fraction,
         "gamma": shared.get("gamma", _batchirl_default("gamma")),
         "solver_steps": shared.get("solver_steps", _batchirl_default("solver_steps")),
-        "solver_kwargs": shared.get("solver_kwargs", {}), "policy_kwargs": shared.get("policy_kwargs"),
-    }  # fmt: skip
+        "solver_kwargs": shared.get("solver_kwargs", {}),
+        "policy_kwargs": shared.get("policy_kwargs"),
+    }
     if baseline_features == "tril":
         config["tril_kwargs"] = shared.get("tril_kwargs", {})
     return config
@@ -158,8 +161,12 @@ def _run_batchirl(spec: RunSpec) -> MethodOutput:
     model = BatchIRL("MlpPolicy", spec.buffer, seed=spec.seed, device=spec.device, **spec.config["batchirl_kwargs"])
     model.learn()
     best = model.history[model.best_iteration] if model.best_iteration is not None else model.history[-1]
-    info = {"iterations": len(model.history) - 1, "best_iteration": model.best_iteration,
-            "val_accuracy": best.val_accuracy, "distance": best.distance}  # fmt: skip
+    info = {
+        "iterations": len(model.history) - 1,
+        "best_iteration": model.best_iteration,
+        "val_accuracy": best.val_accuracy,
+        "distance": best.distance,
+    }
     reward = model.learned_reward if model.best_iteration is not None else None
     return MethodOutput(model, reward, info)
 
@@ -235,8 +242,13 @@ def versions() -> dict[str, str]:
 
     from sb3_batchirl.version import __version__
 
-    return {"sb3_batchirl": __version__, "stable_baselines3": stable_baselines3.__version__,
-            "torch": th.__version__, "gymnasium": gymnasium.__version__, "numpy": np.__version__}  # fmt: skip
+    return {
+        "sb3_batchirl": __version__,
+        "stable_baselines3": stable_baselines3.__version__,
+        "torch": th.__version__,
+        "gymnasium": gymnasium.__version__,
+        "numpy": np.__version__,
+    }
 
 
 def score_policy(policy: Any, env_id: str, episodes: int, seed: int) -> tuple[float, float]:
@@ -255,8 +267,9 @@ def score_policy(policy: Any, env_id: str, episodes: int, seed: int) -> tuple[fl
     env = DummyVecEnv([lambda: Monitor(gym.make(env_id))])
     env.seed(seed)  # applied at evaluate_policy's reset: every method meets the same start states
     try:
-        returns, _ = evaluate_policy(policy, env, n_eval_episodes=episodes, deterministic=True,
-                                     return_episode_rewards=True)  # fmt: skip
+        returns, _ = evaluate_policy(
+            policy, env, n_eval_episodes=episodes, deterministic=True, return_episode_rewards=True
+        )
     finally:
         env.close()
     return float(np.mean(returns)), float(np.std(returns))

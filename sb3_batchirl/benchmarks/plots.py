@@ -18,8 +18,14 @@ import numpy as np
 __all__ = ["markdown_table", "mean_se", "plot_returns", "references", "summarise", "write_reports"]
 
 # The paper draws TRIL+DSFN in red; fixed colours keep a method's line the same colour in every panel and run.
-_COLOURS = {"batchirl": "tab:red", "lstd_mu": "tab:blue", "scirl": "tab:green", "tril": "tab:orange",
-            "il": "tab:purple", "random": "tab:gray"}  # fmt: skip
+_COLOURS = {
+    "batchirl": "tab:red",
+    "lstd_mu": "tab:blue",
+    "scirl": "tab:green",
+    "tril": "tab:orange",
+    "il": "tab:purple",
+    "random": "tab:gray",
+}
 
 
 def mean_se(values: Sequence[float]) -> tuple[float, float | None]:
@@ -54,11 +60,20 @@ def summarise(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
         ok = [r for r in group if r.get("status", "ok") == "ok"]
         ret, ret_se = mean_se([_number(r["return_mean"]) for r in ok])
         score, score_se = mean_se([_number(r["score"]) for r in ok])
-        out.append({
-            "env": env, "n_trajectories": n, "method": method, "runs": len(ok), "failed": len(group) - len(ok),
-            "return_mean": ret, "return_se": ret_se, "score_mean": score, "score_se": score_se,
-            "seconds_mean": mean_se([_number(r["seconds"]) for r in ok])[0],
-        })  # fmt: skip
+        out.append(
+            {
+                "env": env,
+                "n_trajectories": n,
+                "method": method,
+                "runs": len(ok),
+                "failed": len(group) - len(ok),
+                "return_mean": ret,
+                "return_se": ret_se,
+                "score_mean": score,
+                "score_se": score_se,
+                "seconds_mean": mean_se([_number(r["seconds"]) for r in ok])[0],
+            }
+        )
     return out
 
 
@@ -132,8 +147,10 @@ def plot_returns(
     axes = fig.subplots(1, max(len(envs), 1), squeeze=False)[0]
     for ax, env in zip(axes, envs):
         for method in methods:
-            points = sorted((e for e in summary if e["env"] == env and e["method"] == method and e["runs"]),
-                            key=lambda e: e["n_trajectories"])  # fmt: skip
+            points = sorted(
+                (e for e in summary if e["env"] == env and e["method"] == method and e["runs"]),
+                key=lambda e: e["n_trajectories"],
+            )
             if not points:
                 continue
             x = [e["n_trajectories"] for e in points]

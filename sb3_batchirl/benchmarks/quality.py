@@ -60,8 +60,9 @@ def _dsfn_accuracy(model: Any, env_id: str, seed: int) -> dict[str, float]:
     return errors
 
 
-def run_one(env_id: str, n_trajectories: int, seed: int, overrides: dict[str, Any], episodes: int,
-            check_dsfn: bool) -> dict[str, Any]:  # fmt: skip
+def run_one(
+    env_id: str, n_trajectories: int, seed: int, overrides: dict[str, Any], episodes: int, check_dsfn: bool
+) -> dict[str, Any]:
     """Train and score one BatchIRL run; returns a JSON-able row."""
     from sb3_batchirl.irl.batch_irl import BatchIRL
 
@@ -75,12 +76,21 @@ def run_one(env_id: str, n_trajectories: int, seed: int, overrides: dict[str, An
     irl = _score(model, env_id, episodes, 10_000 + seed)
     tril = _score(model.tril, env_id, episodes, 10_000 + seed)
     row = {
-        "env": env_id, "n_trajectories": n_trajectories, "seed": seed, "seconds": seconds,
-        "iterations": len(model.history) - 1, "best_iteration": model.best_iteration,
-        "return_batchirl": irl, "return_tril": tril, "expert": expert, "random": random,
-        "score_batchirl": normalised(irl, expert, random), "score_tril": normalised(tril, expert, random),
-        "history": [r.to_dict() for r in model.history], "overrides": overrides,
-    }  # fmt: skip
+        "env": env_id,
+        "n_trajectories": n_trajectories,
+        "seed": seed,
+        "seconds": seconds,
+        "iterations": len(model.history) - 1,
+        "best_iteration": model.best_iteration,
+        "return_batchirl": irl,
+        "return_tril": tril,
+        "expert": expert,
+        "random": random,
+        "score_batchirl": normalised(irl, expert, random),
+        "score_tril": normalised(tril, expert, random),
+        "history": [r.to_dict() for r in model.history],
+        "overrides": overrides,
+    }
     if check_dsfn:
         row["dsfn_rel_error"] = _dsfn_accuracy(model, env_id, seed)
     return row
@@ -105,14 +115,21 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 def print_table(summary: list[dict[str, Any]]) -> None:
     """One line per (env, n)."""
-    print(f"{'env':<16}{'n':>5}{'seeds':>6}{'BatchIRL':>16}{'TRIL':>16}{'seconds':>9}{'DSFN err: expert':>18}"
-          f"{'pi_0+iterates':>15}")  # fmt: skip
+    print(
+        f"{'env':<16}{'n':>5}{'seeds':>6}{'BatchIRL':>16}{'TRIL':>16}{'seconds':>9}{'DSFN err: expert':>18}"
+        f"{'pi_0+iterates':>15}"
+    )
     for e in summary:
-        dsfn = (f"{100 * e['dsfn_expert_max']:>17.2f}%{100 * e['dsfn_policies_max']:>14.2f}%"
-                if "dsfn_expert_max" in e else "")  # fmt: skip
-        print(f"{e['env']:<16}{e['n_trajectories']:>5}{e['seeds']:>6}"
-              f"{e['score_batchirl']:>9.3f} ± {e['score_batchirl_se']:.3f}{e['score_tril']:>9.3f} ± "
-              f"{e['score_tril_se']:.3f}{e['seconds']:>9.1f}{dsfn}")  # fmt: skip
+        dsfn = (
+            f"{100 * e['dsfn_expert_max']:>17.2f}%{100 * e['dsfn_policies_max']:>14.2f}%"
+            if "dsfn_expert_max" in e
+            else ""
+        )
+        print(
+            f"{e['env']:<16}{e['n_trajectories']:>5}{e['seeds']:>6}"
+            f"{e['score_batchirl']:>9.3f} ± {e['score_batchirl_se']:.3f}{e['score_tril']:>9.3f} ± "
+            f"{e['score_tril_se']:.3f}{e['seconds']:>9.1f}{dsfn}"
+        )
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -130,8 +147,7 @@ def main(argv: list[str] | None = None) -> None:
     overrides = parse_overrides(args.set)
     jobs = [(e, n, s) for e in args.envs for n in args.n_trajectories for s in args.seeds]
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
-        futures = [pool.submit(run_one, e, n, s, overrides, args.episodes, not args.no_dsfn_check)
-                   for e, n, s in jobs]  # fmt: skip
+        futures = [pool.submit(run_one, e, n, s, overrides, args.episodes, not args.no_dsfn_check) for e, n, s in jobs]
         rows = [f.result() for f in futures]
     summary = summarise(rows)
     print_table(summary)

@@ -46,8 +46,9 @@ ODQN_NET, ODQN_BATCH = [128, 128], 64  # OfflineDDQN's defaults (paper Table 2)
 DSFN_BATCH = 32  # DSFN's default
 
 
-def interleaved_rates(updates: dict[str, Callable[[int], None]], steps: int, warmup: int = 200,
-                      repeats: int = 3) -> dict[str, float]:
+def interleaved_rates(
+    updates: dict[str, Callable[[int], None]], steps: int, warmup: int = 200, repeats: int = 3
+) -> dict[str, float]:
     """Updates per second of each ``update(n)``: the best of ``repeats`` timings of ``steps`` updates.
 
     The timings go round-robin (every update once, then again), so a slow spell of a shared machine falls on
@@ -68,8 +69,15 @@ def _offline_ddqn(buffer: DemonstrationBuffer, behaviour: str, seed: int) -> Any
     from sb3_batchirl.offline_dqn.offline_dqn import OfflineDDQN
 
     policy_kwargs = {"net_arch": ODQN_NET, "activation_fn": nn.Tanh}
-    return OfflineDDQN("MlpPolicy", buffer, behaviour=behaviour, batch_size=ODQN_BATCH, policy_kwargs=policy_kwargs,
-                       seed=seed, device="cpu")  # fmt: skip
+    return OfflineDDQN(
+        "MlpPolicy",
+        buffer,
+        behaviour=behaviour,
+        batch_size=ODQN_BATCH,
+        policy_kwargs=policy_kwargs,
+        seed=seed,
+        device="cpu",
+    )
 
 
 def offline_ddqn_update(buffer: DemonstrationBuffer, behaviour: str, seed: int = 0) -> Callable[[int], None]:
@@ -85,8 +93,15 @@ def sb3_dqn_update(buffer: DemonstrationBuffer, seed: int = 0) -> Callable[[int]
     from stable_baselines3.common.logger import configure
 
     policy_kwargs = {"net_arch": ODQN_NET, "activation_fn": nn.Tanh, "optimizer_kwargs": {"eps": 1e-4}}
-    model = DQN("MlpPolicy", gym.make(ENV_ID), batch_size=ODQN_BATCH, learning_starts=0, policy_kwargs=policy_kwargs,
-                seed=seed, device="cpu")  # fmt: skip
+    model = DQN(
+        "MlpPolicy",
+        gym.make(ENV_ID),
+        batch_size=ODQN_BATCH,
+        learning_starts=0,
+        policy_kwargs=policy_kwargs,
+        seed=seed,
+        device="cpu",
+    )
     model.replay_buffer = buffer  # a ReplayBuffer subclass: SB3's own sample() serves the minibatches
     model.set_logger(configure(None, [""]))
     return lambda n: model.train(gradient_steps=n, batch_size=ODQN_BATCH)
@@ -146,8 +161,9 @@ def _dsfn(buffer: DemonstrationBuffer, mode: str, steps: int, seed: int) -> Any:
 
     phi = random_features(int(np.prod(buffer.obs_shape)), buffer.n_actions, seed=seed)
     # One validation check per timed call and no early stop, so the count is of TD updates.
-    dsfn = DSFN(buffer, phi, mode=mode, max_steps=steps, eval_interval=steps, patience=10**9, tol=0.0, seed=seed,
-                device="cpu")  # fmt: skip
+    dsfn = DSFN(
+        buffer, phi, mode=mode, max_steps=steps, eval_interval=steps, patience=10**9, tol=0.0, seed=seed, device="cpu"
+    )
     return dsfn
 
 
@@ -289,12 +305,17 @@ def end_to_end(n_trajectories: int, data_dir: str, seed: int = 0, episodes: int 
     ret, _ = evaluate_policy(model, env, n_eval_episodes=episodes, deterministic=True)
     per_iteration = [row.seconds for row in model.history[1:]]
     return {
-        "n_trajectories": n_trajectories, "transitions": buffer.n_transitions, "seconds": seconds,
-        "tril_seconds": seconds - sum(per_iteration), "iterations": len(per_iteration),
+        "n_trajectories": n_trajectories,
+        "transitions": buffer.n_transitions,
+        "seconds": seconds,
+        "tril_seconds": seconds - sum(per_iteration),
+        "iterations": len(per_iteration),
         "seconds_per_iteration": float(np.mean(per_iteration)) if per_iteration else float("nan"),
-        "return": float(ret), "score": normalised(float(ret), float(full.expert_return), float(full.random_return)),  # type: ignore[arg-type]
-        "peak_rss_mb": _peak_rss_mb(), "rss_after_data_mb": rss_data,
-    }  # fmt: skip
+        "return": float(ret),  # type: ignore[arg-type]
+        "score": normalised(float(ret), float(full.expert_return), float(full.random_return)),  # type: ignore[arg-type]
+        "peak_rss_mb": _peak_rss_mb(),
+        "rss_after_data_mb": rss_data,
+    }
 
 
 def run_isolated(fn: Callable[..., Any], *args: Any) -> Any:
@@ -309,8 +330,12 @@ def print_tables(result: dict[str, Any]) -> None:
     if rates:
         sb3 = rates["sb3_dqn_train"]
         print(f"{'update':<22}{'steps/s':>10}{'vs SB3 DQN.train':>18}{'vs bare loop':>14}")
-        bare_of = {"offline_ddqn_none": "bare_ddqn_none", "offline_ddqn_bcq": "bare_ddqn_bcq",
-                   "dsfn_plain": "bare_dsfn_plain", "dsfn_robust": "bare_dsfn_robust"}  # fmt: skip
+        bare_of = {
+            "offline_ddqn_none": "bare_ddqn_none",
+            "offline_ddqn_bcq": "bare_ddqn_bcq",
+            "dsfn_plain": "bare_dsfn_plain",
+            "dsfn_robust": "bare_dsfn_robust",
+        }
         for name, rate in rates.items():
             bare = f"{rate / rates[bare_of[name]]:>14.2f}" if name in bare_of else ""
             print(f"{name:<22}{rate:>10.0f}{rate / sb3:>18.2f}{bare}")
@@ -318,27 +343,40 @@ def print_tables(result: dict[str, Any]) -> None:
         print(f"(one-off BCQ behaviour fit before Q-learning: {result['bcq_behaviour_fit_seconds']:.2f} s)")
     runs = result.get("end_to_end", [])
     if runs:
-        print(f"\n{'trajectories':>12}{'transitions':>12}{'seconds':>9}{'TRIL s':>8}{'iters':>6}{'s/iter':>8}"
-              f"{'score':>7}{'peak RSS MB':>12}")  # fmt: skip
+        print(
+            f"\n{'trajectories':>12}{'transitions':>12}{'seconds':>9}{'TRIL s':>8}{'iters':>6}{'s/iter':>8}"
+            f"{'score':>7}{'peak RSS MB':>12}"
+        )
         for r in runs:
-            print(f"{r['n_trajectories']:>12}{r['transitions']:>12}{r['seconds']:>9.1f}{r['tril_seconds']:>8.1f}"
-                  f"{r['iterations']:>6}{r['seconds_per_iteration']:>8.1f}{r['score']:>7.3f}"
-                  f"{r['peak_rss_mb']:>12.0f}")  # fmt: skip
+            print(
+                f"{r['n_trajectories']:>12}{r['transitions']:>12}{r['seconds']:>9.1f}{r['tril_seconds']:>8.1f}"
+                f"{r['iterations']:>6}{r['seconds_per_iteration']:>8.1f}{r['score']:>7.3f}"
+                f"{r['peak_rss_mb']:>12.0f}"
+            )
 
 
 def environment() -> dict[str, Any]:
     """What the figures were measured on."""
     import stable_baselines3
 
-    return {"torch": th.__version__, "stable_baselines3": stable_baselines3.__version__,
-            "python": platform.python_version(), "machine": platform.machine(), "processor": platform.processor(),
-            "cpu_count": multiprocessing.cpu_count(), "torch_threads": th.get_num_threads()}  # fmt: skip
+    return {
+        "torch": th.__version__,
+        "stable_baselines3": stable_baselines3.__version__,
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+        "processor": platform.processor(),
+        "cpu_count": multiprocessing.cpu_count(),
+        "torch_threads": th.get_num_threads(),
+    }
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Entry point."""
-    parser = argparse.ArgumentParser(prog="python -m sb3_batchirl.benchmarks.speed", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    parser = argparse.ArgumentParser(
+        prog="python -m sb3_batchirl.benchmarks.speed",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--steps", type=int, default=3000, help="updates per throughput timing (best of 3)")
     parser.add_argument("--sizes", type=int, nargs="*", default=[10, 100, 1000], help="trajectories per BatchIRL run")
     parser.add_argument("--skip-throughput", action="store_true")

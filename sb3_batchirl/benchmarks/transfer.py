@@ -53,12 +53,24 @@ ALGOS: dict[str, type[DQN] | type[PPO]] = {"dqn": DQN, "ppo": PPO}
 BASES = ("state_action", "state_only", "state_max")
 TRANSFORMS = ("normalised", "signed", "shaped")
 #: Defaults of the full benchmark and of ``--quick`` (command-line options override them).
-FULL: dict[str, Any] = {"envs": ["CartPole-v1", "MountainCar-v0", "Acrobot-v1"], "n_demos": [10, 100],
-                        "seeds": [0, 1, 2], "reward_modes": ["state_action", "state_only", "normalised"],
-                        "timesteps_scale": 1.0, "episodes": 20, "out": "results/transfer"}  # fmt: skip
-QUICK: dict[str, Any] = {"envs": ["CartPole-v1"], "n_demos": [10], "seeds": [0],
-                         "reward_modes": ["state_action", "state_only+signed"], "timesteps_scale": 0.01,
-                         "episodes": 5, "out": "results/transfer_quick"}  # fmt: skip
+FULL: dict[str, Any] = {
+    "envs": ["CartPole-v1", "MountainCar-v0", "Acrobot-v1"],
+    "n_demos": [10, 100],
+    "seeds": [0, 1, 2],
+    "reward_modes": ["state_action", "state_only", "normalised"],
+    "timesteps_scale": 1.0,
+    "episodes": 20,
+    "out": "results/transfer",
+}
+QUICK: dict[str, Any] = {
+    "envs": ["CartPole-v1"],
+    "n_demos": [10],
+    "seeds": [0],
+    "reward_modes": ["state_action", "state_only+signed"],
+    "timesteps_scale": 0.01,
+    "episodes": 5,
+    "out": "results/transfer_quick",
+}
 VARIANT_OF = {original: variant for variant, (original, _) in VARIANTS.items()}
 
 
@@ -156,9 +168,14 @@ def agent_config(agent: str, env_id: str, scale: float = 1.0, path: str | Path =
     n_timesteps = max(int(float(hyper.pop("n_timesteps")) * scale), 1)
     if "learning_starts" in hyper:  # a scaled-down smoke budget must still train at all
         hyper["learning_starts"] = min(int(hyper["learning_starts"]), n_timesteps // 5)
-    return {"algo": agent, "n_timesteps": n_timesteps, "n_envs": int(hyper.pop("n_envs", 1)),
-            "normalize": bool(hyper.pop("normalize", False)), "policy": hyper.pop("policy", "MlpPolicy"),
-            "kwargs": hyper}  # fmt: skip
+    return {
+        "algo": agent,
+        "n_timesteps": n_timesteps,
+        "n_envs": int(hyper.pop("n_envs", 1)),
+        "normalize": bool(hyper.pop("normalize", False)),
+        "policy": hyper.pop("policy", "MlpPolicy"),
+        "kwargs": hyper,
+    }
 
 
 def _decode(kwargs: dict[str, Any]) -> dict[str, Any]:
@@ -169,13 +186,16 @@ def _decode(kwargs: dict[str, Any]) -> dict[str, Any]:
             start = float(value.removeprefix("lin_"))
             out[key] = lambda progress, start=start: progress * start  # progress_remaining runs from 1 to 0
     if "activation_fn" in out.get("policy_kwargs", {}):
-        out["policy_kwargs"] = {**out["policy_kwargs"], "activation_fn": resolve_activation(
-            out["policy_kwargs"]["activation_fn"])}  # fmt: skip
+        out["policy_kwargs"] = {
+            **out["policy_kwargs"],
+            "activation_fn": resolve_activation(out["policy_kwargs"]["activation_fn"]),
+        }
     return out
 
 
-def train_agent(cfg: dict[str, Any], env_id: str, seed: int, reward: ModeReward | None = None,
-                shaped: bool = False) -> tuple[Any, VecNormalize | None]:  # fmt: skip
+def train_agent(
+    cfg: dict[str, Any], env_id: str, seed: int, reward: ModeReward | None = None, shaped: bool = False
+) -> tuple[Any, VecNormalize | None]:
     """Train a fresh agent on ``env_id``, on ``reward`` when given (else the true reward)."""
     kwargs = _decode(cfg["kwargs"])
     venv: VecEnv = make_vec_env(env_id, n_envs=cfg["n_envs"], seed=seed)  # Monitor inside: logs the TRUE return
@@ -217,26 +237,52 @@ class Job:
     @property
     def key(self) -> tuple[str, str, int, int, str, str, str, str]:
         """What identifies a finished run in the CSV."""
-        return (self.env_id, self.target, self.n_demos, self.seed, self.agent, self.condition, self.reward_mode,
-                config_hash(self.config))  # fmt: skip
+        return (
+            self.env_id,
+            self.target,
+            self.n_demos,
+            self.seed,
+            self.agent,
+            self.condition,
+            self.reward_mode,
+            config_hash(self.config),
+        )
 
 
-def build_jobs(envs: Sequence[str], n_demos: Sequence[int], seeds: Sequence[int], agents: Sequence[str],
-               modes: Sequence[str], targets: Sequence[str], scale: float, irl: dict[str, Any],
-               episodes: int) -> list[Job]:  # fmt: skip
+def build_jobs(
+    envs: Sequence[str],
+    n_demos: Sequence[int],
+    seeds: Sequence[int],
+    agents: Sequence[str],
+    modes: Sequence[str],
+    targets: Sequence[str],
+    scale: float,
+    irl: dict[str, Any],
+    episodes: int,
+) -> list[Job]:
     """Every run: per target, the learned-reward agents, the true-reward agents and the copied policies."""
     jobs = []
     for env_id in envs:
         for target in [env_id if t == "original" else VARIANT_OF[env_id] for t in targets]:
             for agent in agents:
                 cfg = agent_config(agent, target, scale)
-                jobs += [Job(env_id, target, 0, s, agent, "true", "true", {"agent": cfg, "episodes": episodes})
-                         for s in seeds]  # fmt: skip
+                jobs += [
+                    Job(env_id, target, 0, s, agent, "true", "true", {"agent": cfg, "episodes": episodes})
+                    for s in seeds
+                ]
                 learned = {"agent": cfg, "irl": irl, "episodes": episodes}
-                jobs += [Job(env_id, target, n, s, agent, "learned", m, learned)
-                         for n in n_demos for m in modes for s in seeds]  # fmt: skip
-            jobs += [Job(env_id, target, n, s, p, "copied", "-", {"irl": irl, "episodes": episodes})
-                     for n in n_demos for s in seeds for p in ("tril", "batchirl")]  # fmt: skip
+                jobs += [
+                    Job(env_id, target, n, s, agent, "learned", m, learned)
+                    for n in n_demos
+                    for m in modes
+                    for s in seeds
+                ]
+            jobs += [
+                Job(env_id, target, n, s, p, "copied", "-", {"irl": irl, "episodes": episodes})
+                for n in n_demos
+                for s in seeds
+                for p in ("tril", "batchirl")
+            ]
     return jobs
 
 
@@ -270,8 +316,11 @@ def train_irl(spec: tuple[str, int, int, dict[str, Any], str]) -> str:
             model = BatchIRL("MlpPolicy", buffer, seed=seed, device="cpu", **irl).learn()
     except Exception as err:
         return f"FAILED {type(err).__name__}: {err}"
-    meta = {"seconds": time.perf_counter() - began, "best_iteration": model.best_iteration,
-            "iterations": len(model.history) - 1}  # fmt: skip
+    meta = {
+        "seconds": time.perf_counter() - began,
+        "best_iteration": model.best_iteration,
+        "iterations": len(model.history) - 1,
+    }
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     Path(path).with_suffix(".json").write_text(json.dumps(meta))
     model.save(path)  # last: the .zip's presence means the cache entry is complete
@@ -282,8 +331,10 @@ def _reward_check(reward: ModeReward, demos: DemonstrationBuffer, target: str, s
     # Is R_w at least higher on the expert's (s, a) than on a random policy's, which is where training starts?
     env = gym.make(target)
     env.action_space.seed(seed)
-    means = [float(reward(f["observations"], f["actions"]).mean()) for f in
-             (demos.flat(), collect_demonstrations(random_policy(env), env, 5, seed=seed).flat())]  # fmt: skip
+    means = [
+        float(reward(f["observations"], f["actions"]).mean())
+        for f in (demos.flat(), collect_demonstrations(random_policy(env), env, 5, seed=seed).flat())
+    ]
     return {"reward_demo": means[0], "reward_random": means[1]}
 
 
@@ -314,11 +365,20 @@ def run_job(job: Job, out: str) -> dict[str, Any]:
     full = load_demonstrations(job.env_id)
     expert, random = float(full.expert_return), float(full.random_return)  # type: ignore[arg-type]
     row: dict[str, Any] = {
-        "env": job.env_id, "target": job.target, "n_demos": job.n_demos, "seed": job.seed, "agent": job.agent,
-        "condition": job.condition, "reward_mode": job.reward_mode, "config_hash": config_hash(job.config),
-        "episodes": job.config["episodes"], "expert_return": expert, "random_return": random, "config": job.config,
+        "env": job.env_id,
+        "target": job.target,
+        "n_demos": job.n_demos,
+        "seed": job.seed,
+        "agent": job.agent,
+        "condition": job.condition,
+        "reward_mode": job.reward_mode,
+        "config_hash": config_hash(job.config),
+        "episodes": job.config["episodes"],
+        "expert_return": expert,
+        "random_return": random,
+        "config": job.config,
         "timesteps": job.config.get("agent", {}).get("n_timesteps", 0),
-    }  # fmt: skip
+    }
     try:
         with _single_thread():  # parallel runs share the cores
             policy, norm = _policy(job, out, full, row)
@@ -332,8 +392,11 @@ def run_job(job: Job, out: str) -> dict[str, Any]:
 
 def build_parser() -> argparse.ArgumentParser:
     """The benchmark's command line (options left out take :data:`FULL`'s values, or :data:`QUICK`'s)."""
-    parser = argparse.ArgumentParser(prog="python -m sb3_batchirl.benchmarks.transfer", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    parser = argparse.ArgumentParser(
+        prog="python -m sb3_batchirl.benchmarks.transfer",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--envs", nargs="+", help=f"original tasks (default {' '.join(FULL['envs'])})")
     parser.add_argument("--n-demos", type=int, nargs="+", help="|D_e| values (default 10 100)")
     parser.add_argument("--seeds", type=int, nargs="+", help="default 0 1 2")
@@ -378,8 +441,17 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"error: {err}") from err
     st["report_only"] = args.report_only  # its summary's other settings are defaults, not what made the rows
     out, csv_path = Path(st["out"]), Path(st["out"]) / "runs.csv"
-    jobs = build_jobs(st["envs"], st["n_demos"], st["seeds"], st["agents"], st["reward_modes"], st["targets"],
-                      st["timesteps_scale"], st["irl"], st["episodes"])  # fmt: skip
+    jobs = build_jobs(
+        st["envs"],
+        st["n_demos"],
+        st["seeds"],
+        st["agents"],
+        st["reward_modes"],
+        st["targets"],
+        st["timesteps_scale"],
+        st["irl"],
+        st["episodes"],
+    )
     todo = []
     if not args.report_only:
         todo = results.pending_jobs(jobs, results.read_rows(csv_path), args.retry_failed)

@@ -22,17 +22,47 @@ import numpy as np
 
 from sb3_batchirl.benchmarks import grid
 
-FIELDS = ("env", "target", "n_demos", "seed", "agent", "condition", "reward_mode", "config_hash", "status",
-          "return_mean", "return_std", "episodes", "score", "expert_return", "random_return", "timesteps", "seconds",
-          "irl_seconds", "reward_demo", "reward_random", "error", "config", "finished_at")  # fmt: skip
+FIELDS = (
+    "env",
+    "target",
+    "n_demos",
+    "seed",
+    "agent",
+    "condition",
+    "reward_mode",
+    "config_hash",
+    "status",
+    "return_mean",
+    "return_std",
+    "episodes",
+    "score",
+    "expert_return",
+    "random_return",
+    "timesteps",
+    "seconds",
+    "irl_seconds",
+    "reward_demo",
+    "reward_random",
+    "error",
+    "config",
+    "finished_at",
+)
 RowKey = tuple[str, str, int, int, str, str, str, str]
 _GROUP = ("target", "condition", "agent", "reward_mode", "n_demos")
 
 
 def row_key(row: dict[str, Any]) -> RowKey:
     """A CSV row's identity, comparable with :attr:`~sb3_batchirl.benchmarks.transfer.Job.key`."""
-    return (row["env"], row["target"], int(row["n_demos"]), int(row["seed"]), row["agent"], row["condition"],
-            row["reward_mode"], row["config_hash"])  # fmt: skip
+    return (
+        row["env"],
+        row["target"],
+        int(row["n_demos"]),
+        int(row["seed"]),
+        row["agent"],
+        row["condition"],
+        row["reward_mode"],
+        row["config_hash"],
+    )
 
 
 def read_rows(path: str | Path) -> list[dict[str, str]]:
@@ -55,8 +85,9 @@ def pending_jobs(jobs: Iterable[Any], rows: Iterable[dict[str, Any]], retry_fail
     return [job for job in jobs if job.key not in done]
 
 
-def execute(fn: Callable[[Any], Any], items: Sequence[Any], workers: int,
-            on_result: Callable[[Any, Any], None]) -> None:  # fmt: skip
+def execute(
+    fn: Callable[[Any], Any], items: Sequence[Any], workers: int, on_result: Callable[[Any, Any], None]
+) -> None:
     """``on_result(item, fn(item))`` for every item, in this process as each finishes (one CSV writer)."""
     if workers <= 1:  # in-process: no start-up cost, easy to debug
         for item in items:
@@ -76,10 +107,15 @@ def append_row(path: str | Path, row: dict[str, Any]) -> None:
 
 def progress_line(row: dict[str, Any]) -> str:
     """One finished run, for the log."""
-    result = (f"return {row['return_mean']:.1f} (score {row['score']:.2f})" if row["status"] == "ok"
-              else f"FAILED {row['error']}")  # fmt: skip
-    return (f"{row['target']} {row['condition']} {row['agent']} {row['reward_mode']} |D_e|={row['n_demos']} "
-            f"seed {row['seed']}: {result}, {row['seconds']:.1f}s")  # fmt: skip
+    result = (
+        f"return {row['return_mean']:.1f} (score {row['score']:.2f})"
+        if row["status"] == "ok"
+        else f"FAILED {row['error']}"
+    )
+    return (
+        f"{row['target']} {row['condition']} {row['agent']} {row['reward_mode']} |D_e|={row['n_demos']} "
+        f"seed {row['seed']}: {result}, {row['seconds']:.1f}s"
+    )
 
 
 def _mean_se(values: Sequence[float]) -> tuple[float, float]:
@@ -95,8 +131,12 @@ def _ranking(group: Sequence[dict[str, Any]]) -> dict[str, Any]:
     if not pairs:
         return {}
     demo, rand = np.asarray(pairs).mean(axis=0)
-    return {"reward_demo": float(demo), "reward_random": float(rand), "ranked_wrong": sum(r > d for d, r in pairs),
-            "ranked": len(pairs)}  # fmt: skip
+    return {
+        "reward_demo": float(demo),
+        "reward_random": float(rand),
+        "ranked_wrong": sum(r > d for d, r in pairs),
+        "ranked": len(pairs),
+    }
 
 
 def summarise(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -118,19 +158,29 @@ def summarise(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
 
 def markdown_table(summary: Sequence[dict[str, Any]]) -> str:
     """One line per (target, condition, agent, mode, |D_e|)."""
-    lines = ["Normalised TRUE return (R - R_random) / (R_expert - R_random), references of the original task's "
-             "bundled data (variants too); mean ± s.e. over seeds.", "",
-             "R_w demo / random: the learned reward's mean on the demonstrations and on a random policy's steps "
-             "(in brackets, the seeds where the random policy gets more).", "",
-             "| target env | condition | agent | reward mode | demos | seeds | score | return | R_w demo / random "
-             "| seconds |", "|---|---|---|---|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
+    lines = [
+        "Normalised TRUE return (R - R_random) / (R_expert - R_random), references of the original task's "
+        "bundled data (variants too); mean ± s.e. over seeds.",
+        "",
+        "R_w demo / random: the learned reward's mean on the demonstrations and on a random policy's steps "
+        "(in brackets, the seeds where the random policy gets more).",
+        "",
+        "| target env | condition | agent | reward mode | demos | seeds | score | return | R_w demo / random "
+        "| seconds |",
+        "|---|---|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
     for e in summary:
         demos = "-" if e["condition"] == "true" else str(e["n_demos"])
-        ranking = (f"{e['reward_demo']:.2f} / {e['reward_random']:.2f} ({e['ranked_wrong']}/{e['ranked']})"
-                   if "ranked" in e else "")  # fmt: skip
-        lines.append(f"| {e['target']} | {e['condition']} | {e['agent']} | {e['reward_mode']} | {demos} | {e['seeds']} "
-                     f"| {e['score']:.3f} ± {e['score_se']:.3f} | {e['return']:.1f} ± {e['return_se']:.1f} "
-                     f"| {ranking} | {e['seconds']:.0f} |")  # fmt: skip
+        ranking = (
+            f"{e['reward_demo']:.2f} / {e['reward_random']:.2f} ({e['ranked_wrong']}/{e['ranked']})"
+            if "ranked" in e
+            else ""
+        )
+        lines.append(
+            f"| {e['target']} | {e['condition']} | {e['agent']} | {e['reward_mode']} | {demos} | {e['seeds']} "
+            f"| {e['score']:.3f} ± {e['score_se']:.3f} | {e['return']:.1f} ± {e['return_se']:.1f} "
+            f"| {ranking} | {e['seconds']:.0f} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -143,14 +193,28 @@ def _panel(ax: Any, entries: list[dict[str, Any]], colours: dict[str, Any], mode
         points = {e["n_demos"]: e for e in learned if (e["agent"], e["reward_mode"]) == bar}
         x = [i + (j - (len(bars) - 1) / 2) * width for i, n in enumerate(sizes) if n in points]
         ys = [points[n] for n in sizes if n in points]
-        ax.bar(x, [e["score"] for e in ys], width, yerr=[e["score_se"] for e in ys], capsize=2, color=colours[bar[0]],
-               alpha=0.3 + 0.7 * (modes.index(bar[1]) + 1) / len(modes), label=f"{bar[0]}, R_w {bar[1]}")  # fmt: skip
+        ax.bar(
+            x,
+            [e["score"] for e in ys],
+            width,
+            yerr=[e["score_se"] for e in ys],
+            capsize=2,
+            color=colours[bar[0]],
+            alpha=0.3 + 0.7 * (modes.index(bar[1]) + 1) / len(modes),
+            label=f"{bar[0]}, R_w {bar[1]}",
+        )
     for e in (e for e in entries if e["condition"] == "true"):
         ax.axhline(e["score"], linestyle="--", color=colours[e["agent"]], label=f"{e['agent']} on the true reward")
     for marker, policy in (("x", "tril"), ("o", "batchirl")):
         copied = [e for e in entries if e["condition"] == "copied" and e["agent"] == policy]
-        ax.scatter([sizes.index(e["n_demos"]) for e in copied], [e["score"] for e in copied], marker=marker,
-                   color="black", zorder=3, label=f"{policy} policy copied")  # fmt: skip
+        ax.scatter(
+            [sizes.index(e["n_demos"]) for e in copied],
+            [e["score"] for e in copied],
+            marker=marker,
+            color="black",
+            zorder=3,
+            label=f"{policy} policy copied",
+        )
     ax.set_xticks(range(len(sizes)), [str(n) for n in sizes])
     low, high = ax.get_ylim()
     ax.set_ylim(min(low, -0.05), max(high, 1.05))  # random (0) and expert (1) always in view
@@ -174,7 +238,7 @@ def plot(summary: Sequence[dict[str, Any]], path: str | Path) -> Path:
     for ax, target in zip(axes, targets):
         _panel(ax, [e for e in summary if e["target"] == target], colours, modes)
         ax.set_title(target)
-    for ax in axes[len(targets):]:
+    for ax in axes[len(targets) :]:
         ax.set_visible(False)
     legend: dict[str, Any] = {}  # panels differ in their bars (modes run on one task only): one legend for all
     for ax in axes[: len(targets)]:

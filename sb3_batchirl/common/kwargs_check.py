@@ -47,8 +47,10 @@ def _matches(value: Any, hint: Any) -> bool:
     container = origin or hint
     if container in (list, tuple, Sequence, typing.Sequence):
         args = [a for a in typing.get_args(hint) if a is not Ellipsis]
-        return isinstance(value, (list, tuple)) and all(_matches(v, args[0]) for v in value) if args else isinstance(
-            value, (list, tuple)
+        return (
+            isinstance(value, (list, tuple)) and all(_matches(v, args[0]) for v in value)
+            if args
+            else isinstance(value, (list, tuple))
         )
     if container in (dict, Mapping, typing.Mapping):
         return isinstance(value, Mapping)

@@ -247,9 +247,7 @@ class DemonstrationBuffer(ReplayBuffer):
         rows = np.concatenate([np.arange(self.traj_starts[k], self.traj_ends[k]) for k in idx])
         return self._subset(rows, self.trajectory_ids[idx])
 
-    def _subset(
-        self, rows: np.ndarray, ids: np.ndarray, cut_at: np.ndarray | None = None
-    ) -> DemonstrationBuffer:
+    def _subset(self, rows: np.ndarray, ids: np.ndarray, cut_at: np.ndarray | None = None) -> DemonstrationBuffer:
         flat = self.flat()
         trunc = flat["truncations"][rows].copy()
         if cut_at is not None:

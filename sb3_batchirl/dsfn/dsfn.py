@@ -46,14 +46,26 @@ _ERROR_FLOOR = 1e-8  # relative squared validation error below which progress is
 #: target rate 0.01, one-step targets); ``robust`` holds the values chosen by measurement (see ``DSFN``).
 MODES: dict[str, dict[str, Any]] = {
     "plain": dict(
-        learning_rate=3e-4, tau=0.01, trace=0.0, residual=False, support_weight=0.0, clip_targets=False,
-        max_grad_norm=None, plateau_decay=1.0,
+        learning_rate=3e-4,
+        tau=0.01,
+        trace=0.0,
+        residual=False,
+        support_weight=0.0,
+        clip_targets=False,
+        max_grad_norm=None,
+        plateau_decay=1.0,
     ),
     "robust": dict(
-        learning_rate=3e-3, tau=0.05, trace=1.0, residual=True, support_weight=0.0, clip_targets=True,
-        max_grad_norm=10.0, plateau_decay=0.5,
+        learning_rate=3e-3,
+        tau=0.05,
+        trace=1.0,
+        residual=True,
+        support_weight=0.0,
+        clip_targets=True,
+        max_grad_norm=10.0,
+        plateau_decay=0.5,
     ),
-}  # fmt: skip
+}
 
 
 @dataclass(frozen=True)
@@ -265,8 +277,9 @@ class DSFN:
         self._set_lr(self._arch[2])
         while steps < self.max_steps and bad < self.patience:
             chunk = min(self.eval_interval, self.max_steps - steps)
-            batches = th.randint(len(self.train.obs), (chunk, self.batch_size), generator=self._generator,
-                                 device=self.device)  # fmt: skip
+            batches = th.randint(
+                len(self.train.obs), (chunk, self.batch_size), generator=self._generator, device=self.device
+            )
             for idx in batches:
                 if self.trace > 0 and steps % self.refresh_interval == 0:  # tree-backup returns from the target
                     returns = self.rule.targets(self.target, self.train, tables)[0]
@@ -327,9 +340,14 @@ class DSFN:
     def training_state(self) -> dict[str, Any]:
         """What warm-started :meth:`evaluate` calls continue from, as tensor state for a checkpoint: both networks,
         the optimizer, the minibatch generator and the seed (used when ``warm_start=False`` re-initialises)."""
-        return {"network": self.network.state_dict(), "target": self.target.state_dict(),
-                "optimizer": self.optimizer.state_dict(), "generator": self._generator.get_state(),
-                "device_type": self._generator.device.type, "seed": self.seed}  # fmt: skip
+        return {
+            "network": self.network.state_dict(),
+            "target": self.target.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "generator": self._generator.get_state(),
+            "device_type": self._generator.device.type,
+            "seed": self.seed,
+        }
 
     def load_training_state(self, state: dict[str, Any]) -> None:
         """Continue from :meth:`training_state` output of a DSFN built on the same data with the same options.
@@ -344,9 +362,7 @@ class DSFN:
         self.optimizer.load_state_dict(state["optimizer"])
         self._generator.set_state(state["generator"].cpu())
 
-    def _start_value(
-        self, policy: Any, start_observations: Any, deterministic: bool, returns: th.Tensor
-    ) -> np.ndarray:
+    def _start_value(self, policy: Any, start_observations: Any, deterministic: bool, returns: th.Tensor) -> np.ndarray:
         raw = self.raw_start_obs if start_observations is None else np.asarray(start_observations)
         probs = th.as_tensor(action_probabilities(policy, raw, self.n_actions, deterministic), dtype=th.float32)
         mu_all = self._mu_all(self._flat(raw))

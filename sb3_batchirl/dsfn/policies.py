@@ -337,9 +337,16 @@ class TargetRule:
             value[rows], taken[rows], n_clamped = self.next_values(net, split, tables, rows, count=True)
             n_total += n_clamped
         returns = tree_backup_targets(
-            split.phi, split.nonterminal, value, taken, tables.next_prob, self.gamma, self.trace, split.max_len,
+            split.phi,
+            split.nonterminal,
+            value,
+            taken,
+            tables.next_prob,
+            self.gamma,
+            self.trace,
+            split.max_len,
             consume=True,
-        )  # trace 0 is Eqn. 2 exactly  # fmt: skip
+        )  # trace 0 is Eqn. 2 exactly
         return returns, n_total / max(returns.numel() * split.n_actions, 1)
 
     def predict(self, out: th.Tensor, split: TransitionTensors, idx: th.Tensor | slice) -> th.Tensor:

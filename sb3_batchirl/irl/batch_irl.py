@@ -48,8 +48,11 @@ def _check_choices_and_tolerances(
     """Refuse bad names and stopping thresholds when the model is built, not after TRIL has trained in learn()."""
     if not (isinstance(policy, str) or (isinstance(policy, type) and issubclass(policy, BasePolicy))):
         raise TypeError(f"policy must be a name such as 'MlpPolicy' or a policy class, got {policy!r}")
-    for name, value, allowed in (("weight_method", weight_method, WEIGHT_METHODS), ("estimator", estimator, ESTIMATORS),
-                                 ("features", features, FEATURES)):  # fmt: skip
+    for name, value, allowed in (
+        ("weight_method", weight_method, WEIGHT_METHODS),
+        ("estimator", estimator, ESTIMATORS),
+        ("features", features, FEATURES),
+    ):
         if value not in allowed:
             raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
     for name, value in zip(("epsilon", "delta", "accuracy_change_tol"), tolerances, strict=True):
@@ -130,9 +133,16 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         if not 0.0 < validation_fraction < 1.0 or not 0.0 <= gamma < 1.0 or n_iterations < 1 or solver_steps < 1:
             raise ValueError("need 0 < validation_fraction < 1, 0 <= gamma < 1, n_iterations >= 1, solver_steps >= 1")
         super().__init__(
-            policy, env, learning_rate=3e-4, policy_kwargs=policy_kwargs, tensorboard_log=tensorboard_log,
-            verbose=verbose, device=device, seed=seed, supported_action_spaces=None,
-        )  # fmt: skip
+            policy,
+            env,
+            learning_rate=3e-4,
+            policy_kwargs=policy_kwargs,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            seed=seed,
+            supported_action_spaces=None,
+        )
         if self.env is not None:
             check_discrete_actions(self.env.action_space, "the env's", "BatchIRL")
         self.n_trajectories, self.validation_fraction, self.gamma = n_trajectories, validation_fraction, gamma
@@ -166,8 +176,9 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         threshold = self.solver_kwargs.get("bcq_threshold", DEFAULT_BCQ_THRESHOLD) if behaviour == "bcq" else None
         kwargs = decode_policy_kwargs(self.policy_kwargs)  # names from a config ("tanh") as OfflineDDQN takes them
         try:
-            policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **kwargs,
-                                       bcq_threshold=threshold)  # fmt: skip
+            policy = self.policy_class(
+                self.observation_space, self.action_space, self.lr_schedule, **kwargs, bcq_threshold=threshold
+            )
         except (RuntimeError, ValueError) as err:  # the policy's (or torch's) refusal of, e.g., a bad layer width
             raise ValueError(f"policy_kwargs {self.policy_kwargs} do not build a policy: {err}") from err
         self.policy = policy.to(self.device)  # type: ignore[assignment]
@@ -245,8 +256,7 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
             self.set_logger(configure_logger(quiet_tables, self.tensorboard_log, tb_log_name, reset_num_timesteps))
         self._run_budget = budget
         total = resume.header["total_timesteps"] if resume is not None else budget
-        total_timesteps, cb = self._setup_offline_learn(total, callback, reset_num_timesteps, tb_log_name,
-                                                        progress_bar)  # fmt: skip
+        total_timesteps, cb = self._setup_offline_learn(total, callback, reset_num_timesteps, tb_log_name, progress_bar)
         if resume is not None:
             self.num_timesteps = self._num_timesteps_at_start = int(resume.header["num_timesteps"])
         self._custom_logger = custom_logger
@@ -276,11 +286,19 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         self.mu_expert = expert_feature_expectations(train, fm, self.gamma)
         if not np.all(np.isfinite(self.mu_expert)):
             raise FloatingPointError(f"BatchIRL iteration 0, feature map: mu_E is NaN/inf{self._writer.note()}")
-        self._estimator = make_estimator(self.estimator, train, val, fm, self.gamma, self.seed, self.device,
-                                         self.estimator_kwargs, self.tril)  # fmt: skip
+        self._estimator = make_estimator(
+            self.estimator, train, val, fm, self.gamma, self.seed, self.device, self.estimator_kwargs, self.tril
+        )
         policy_class: Any = self.policy_class  # an OfflineQPolicy class: _setup_model built one
-        self._solver = OfflineDDQN(policy_class, train, gamma=self.gamma, seed=self.seed, device=self.device,
-                                   policy_kwargs=self.policy_kwargs, **self.solver_kwargs)  # fmt: skip
+        self._solver = OfflineDDQN(
+            policy_class,
+            train,
+            gamma=self.gamma,
+            seed=self.seed,
+            device=self.device,
+            policy_kwargs=self.policy_kwargs,
+            **self.solver_kwargs,
+        )
         self._feature_map = fm
         if resume is not None and resume.stage == "iteration":
             resume.restore_components(self)  # estimator, solver and RNGs as they were after the last iteration
@@ -310,8 +328,15 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
             self._solver.learn(self.solver_steps, reset_num_timesteps=False, log_interval=0)
         self.iterate_states.append({k: v.detach().clone() for k, v in self._solver.policy.state_dict().items()})
         row = self._evaluate_policy(i, self._solver, began)
-        return IRLIteration(**{**row.to_dict(), "weights": solution.w.tolist(), "margin": solution.margin,
-                               "qp_status": solution.status, "solver_steps": self.solver_steps})  # fmt: skip
+        return IRLIteration(
+            **{
+                **row.to_dict(),
+                "weights": solution.w.tolist(),
+                "margin": solution.margin,
+                "qp_status": solution.status,
+                "solver_steps": self.solver_steps,
+            }
+        )
 
     def _weights(self) -> MarginSolution:
         mus = np.array([row.mu for row in self.history])
@@ -324,8 +349,9 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
                 w, mu_bar = projection_step(self.mu_expert, mu_bar, mu)
             norm = float(np.linalg.norm(w))
             status = "optimal" if norm > 1e-12 else "degenerate"
-            solution = MarginSolution(w=w / norm if norm > 1e-12 else w, margin=norm, status=status,
-                                      message="projection")  # fmt: skip
+            solution = MarginSolution(
+                w=w / norm if norm > 1e-12 else w, margin=norm, status=status, message="projection"
+            )
         if not (np.all(np.isfinite(solution.w)) and np.isfinite(solution.margin)):
             raise FloatingPointError(f"the {self.weight_method} weights or margin are NaN/inf ({solution.margin})")
         return solution
@@ -343,10 +369,15 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         accuracy = float(np.mean(probs.argmax(axis=1) == flat["actions"]))
         extra = {k: float(getattr(result, k)) for k in ("val_td_error", "off_support_mass") if hasattr(result, k)}
         return IRLIteration(
-            iteration=i, policy="TRIL" if i == 0 else "OfflineDDQN", mu=mu.tolist(),
-            distance=distance(self.mu_expert, mu), val_accuracy=accuracy,
-            estimator_steps=int(getattr(result, "n_steps", 0)), seconds=time.perf_counter() - began, extra=extra,
-        )  # fmt: skip
+            iteration=i,
+            policy="TRIL" if i == 0 else "OfflineDDQN",
+            mu=mu.tolist(),
+            distance=distance(self.mu_expert, mu),
+            val_accuracy=accuracy,
+            estimator_steps=int(getattr(result, "n_steps", 0)),
+            seconds=time.perf_counter() - began,
+            extra=extra,
+        )
 
     def _record(self, row: IRLIteration) -> None:
         self.history.append(row)
@@ -358,8 +389,10 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         self.logger.record("time/iteration_seconds", row.seconds)
         if self.verbose >= 1:
             margin = "" if row.margin is None else f" margin {row.margin:.4f} ({row.qp_status})"
-            print(f"IRL iteration {row.iteration} [{row.policy}]: ||mu_E - mu|| {row.distance:.4f}, "
-                  f"val accuracy {row.val_accuracy:.3f}{margin}, {row.seconds:.1f}s")  # fmt: skip
+            print(
+                f"IRL iteration {row.iteration} [{row.policy}]: ||mu_E - mu|| {row.distance:.4f}, "
+                f"val accuracy {row.val_accuracy:.3f}{margin}, {row.seconds:.1f}s"
+            )
 
     def _should_stop(self) -> bool:
         last = self.history[-1]
@@ -383,9 +416,25 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
 
     # ----- files ----------------------------------------------------------------------------------
     def _hyperparameters(self) -> dict[str, Any]:
-        names = ("n_trajectories", "validation_fraction", "gamma", "n_iterations", "epsilon", "delta",
-                 "accuracy_change_tol", "weight_method", "estimator", "features", "solver_steps", "tril_kwargs",
-                 "estimator_kwargs", "solver_kwargs", "tensorboard_log", "verbose", "seed")  # fmt: skip
+        names = (
+            "n_trajectories",
+            "validation_fraction",
+            "gamma",
+            "n_iterations",
+            "epsilon",
+            "delta",
+            "accuracy_change_tol",
+            "weight_method",
+            "estimator",
+            "features",
+            "solver_steps",
+            "tril_kwargs",
+            "estimator_kwargs",
+            "solver_kwargs",
+            "tensorboard_log",
+            "verbose",
+            "seed",
+        )
         return {name: getattr(self, name) for name in names}
 
     def _extra_header(self) -> dict[str, Any]:

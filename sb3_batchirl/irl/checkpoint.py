@@ -96,9 +96,14 @@ def run_config(model: BatchIRL) -> dict[str, Any]:
         policy_kwargs: Any = encode_policy_kwargs(model.policy_kwargs)
     except (TypeError, ValueError):
         policy_kwargs = model.policy_kwargs
-    config = {**hyper, "policy": model._policy_name(), "policy_kwargs": policy_kwargs, "device": model.device.type,
-              "observation_space": space_to_dict(model.observation_space),
-              "action_space": space_to_dict(model.action_space)}  # fmt: skip
+    config = {
+        **hyper,
+        "policy": model._policy_name(),
+        "policy_kwargs": policy_kwargs,
+        "device": model.device.type,
+        "observation_space": space_to_dict(model.observation_space),
+        "action_space": space_to_dict(model.action_space),
+    }
     return json.loads(json.dumps(_plain(config)))  # the form it has after a round trip through the header
 
 
@@ -134,11 +139,19 @@ def write_checkpoint(model: BatchIRL, path: str | os.PathLike[str], stage: str, 
     tril_header, tril_tensors = model.tril.archive_parts()
     rng_header, rng_tensors = _rng_state()
     header = {
-        "kind": CHECKPOINT_KIND, "checkpoint_version": CHECKPOINT_VERSION, "stage": stage, "stopped": bool(stopped),
-        "config": run_config(model), "fingerprint": model._fingerprint, "budget": model._run_budget,
-        "total_timesteps": int(model._total_timesteps), "num_timesteps": int(model.num_timesteps),
-        "history": [row.to_dict() for row in model.history], "tril": tril_header, "rng": rng_header,
-    }  # fmt: skip
+        "kind": CHECKPOINT_KIND,
+        "checkpoint_version": CHECKPOINT_VERSION,
+        "stage": stage,
+        "stopped": bool(stopped),
+        "config": run_config(model),
+        "fingerprint": model._fingerprint,
+        "budget": model._run_budget,
+        "total_timesteps": int(model._total_timesteps),
+        "num_timesteps": int(model.num_timesteps),
+        "history": [row.to_dict() for row in model.history],
+        "tril": tril_header,
+        "rng": rng_header,
+    }
     tensors: dict[str, Any] = {"tril": tril_tensors, "rng": rng_tensors}
     tensors.update({f"iterate_{i + 1}": state for i, state in enumerate(model.iterate_states)})
     if stage == "iteration":
@@ -179,9 +192,14 @@ def restore_model_file(model: BatchIRL, header: dict[str, Any], tensors: dict[st
         if model.features == "tril" and model.tril is None:
             raise ValueError("the file has a TRIL feature map but no TRIL model")
         model._feature_map = rebuild_feature_map(
-            model.features, model.tril, header.get("env_id"), model.observation_space, model.action_space,
-            model.seed, tensors["feature_map"],
-        )  # fmt: skip
+            model.features,
+            model.tril,
+            header.get("env_id"),
+            model.observation_space,
+            model.action_space,
+            model.seed,
+            tensors["feature_map"],
+        )
 
 
 class CheckpointWriter:
@@ -253,10 +271,15 @@ def _valid_row(row: Any, i: int, dim: int) -> bool:
     margin_ok = row.get("margin") is None or _is_number(row.get("margin"))
     counters = [row["iteration"] == i, row.get("estimator_steps", 0), row.get("solver_steps", 0)]
     return (
-        all(map(_is_number, numbers)) and margin_ok and _is_int(row["iteration"]) and all(map(_is_int, counters[1:]))
-        and counters[0] and isinstance(row["policy"], str) and isinstance(row.get("qp_status"), str | None)
+        all(map(_is_number, numbers))
+        and margin_ok
+        and _is_int(row["iteration"])
+        and all(map(_is_int, counters[1:]))
+        and counters[0]
+        and isinstance(row["policy"], str)
+        and isinstance(row.get("qp_status"), str | None)
         and isinstance(row.get("extra", {}), dict)
-    )  # fmt: skip
+    )
 
 
 def parse_history(rows: Any) -> list[IRLIteration]:

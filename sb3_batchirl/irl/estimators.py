@@ -127,8 +127,10 @@ def make_estimator(
         model = kwargs.get("transition_model")
         if model is not None and (model != "tril" or tril is None):
             # A name, not a callable: configs and model files hold data only, and the callable is rebuilt from TRIL
-            raise ValueError(f'BatchIRL takes transition_model="tril" (TRIL\'s transition channel) or None, got '
-                             f"{model!r}; pass a callable model to DSFN itself")  # fmt: skip
+            raise ValueError(
+                f'BatchIRL takes transition_model="tril" (TRIL\'s transition channel) or None, got '
+                f"{model!r}; pass a callable model to DSFN itself"
+            )
         if model == "tril":
             kwargs = {**kwargs, "transition_model": tril.transition_model()}
         if kwargs.get("mode", "robust") == "robust" and kwargs.get("transition_model") is None:

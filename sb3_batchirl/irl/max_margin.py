@@ -21,7 +21,12 @@ import qpsolvers
 from numpy.typing import ArrayLike
 
 __all__ = [
-    "MarginSolution", "MaxMarginError", "max_margin_weights", "min_norm_point", "mixture_weights", "projection_step",
+    "MarginSolution",
+    "MaxMarginError",
+    "max_margin_weights",
+    "min_norm_point",
+    "mixture_weights",
+    "projection_step",
 ]
 
 # Relative tolerance (w.r.t. the largest difference vector) below which a vector counts as zero. OSQP with polishing
@@ -67,8 +72,10 @@ def _as_vector(x: ArrayLike, name: str) -> np.ndarray:
     except (TypeError, ValueError) as exc:
         raise MaxMarginError(f"{name} must be a numeric vector; could not convert it to floats ({exc}).") from exc
     if arr.ndim != 1 or arr.size == 0:
-        raise MaxMarginError(f"{name} must be a non-empty 1-D vector of shape (d,), got shape {arr.shape}; "
-                             "flatten it or pass a single feature-expectation vector.")
+        raise MaxMarginError(
+            f"{name} must be a non-empty 1-D vector of shape (d,), got shape {arr.shape}; "
+            "flatten it or pass a single feature-expectation vector."
+        )
     if not np.all(np.isfinite(arr)):
         raise MaxMarginError(f"{name} contains NaN or inf; check the feature-expectation estimates that produced it.")
     return arr
@@ -87,16 +94,19 @@ def _as_matrix(x: ArrayLike, name: str, dim: int | None = None) -> np.ndarray:
     try:
         arr = np.array(x, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise MaxMarginError(f"{name} must be a (k, d) array or a list of equal-length (d,) vectors; "
-                             f"could not convert it ({exc}).") from exc
+        raise MaxMarginError(
+            f"{name} must be a (k, d) array or a list of equal-length (d,) vectors; could not convert it ({exc})."
+        ) from exc
     if arr.ndim == 1 and arr.size > 0 and dim is not None and arr.size == dim:
         # A single (d,) vector is an unambiguous one-policy input; accept it rather than making callers wrap it.
         arr = arr[None, :]
     if arr.ndim != 2 or arr.shape[0] == 0 or arr.shape[1] == 0:
         raise MaxMarginError(f"{name} must have shape (k, d) with k >= 1 and d >= 1, got shape {arr.shape}.")
     if dim is not None and arr.shape[1] != dim:
-        raise MaxMarginError(f"{name} has feature dimension {arr.shape[1]} but mu_expert has {dim}; "
-                             "compute all feature expectations with the same feature map.")
+        raise MaxMarginError(
+            f"{name} has feature dimension {arr.shape[1]} but mu_expert has {dim}; "
+            "compute all feature expectations with the same feature map."
+        )
     if not np.all(np.isfinite(arr)):
         raise MaxMarginError(f"{name} contains NaN or inf; check the feature-expectation estimates that produced it.")
     return arr
@@ -108,8 +118,10 @@ def _check_solver(solver: str) -> None:
     :param solver: qpsolvers backend name.
     """
     if solver not in qpsolvers.available_solvers:
-        raise MaxMarginError(f"QP solver {solver!r} is not installed; available: {qpsolvers.available_solvers}. "
-                             "Install it or pass one of those names.")
+        raise MaxMarginError(
+            f"QP solver {solver!r} is not installed; available: {qpsolvers.available_solvers}. "
+            "Install it or pass one of those names."
+        )
 
 
 def _solve_qp(solver: str, **problem: np.ndarray) -> np.ndarray | None:
@@ -233,18 +245,26 @@ def max_margin_weights(mu_expert: ArrayLike, mu_policies: ArrayLike, solver: str
     scale = float(np.max(np.linalg.norm(diffs, axis=1)))
     # Relative test: feature expectations are averages of O(1) features, so differences at round-off level vanish.
     if scale <= _REL_TOL * max(float(np.max(np.abs(mu_e))), float(np.max(np.abs(mus)))):
-        return MarginSolution(np.zeros(mu_e.size), 0.0, "degenerate",
-                              "Every policy matches the expert's feature expectations; any w has margin 0. "
-                              "The expert is already matched, so apprenticeship learning can stop.")
+        return MarginSolution(
+            np.zeros(mu_e.size),
+            0.0,
+            "degenerate",
+            "Every policy matches the expert's feature expectations; any w has margin 0. "
+            "The expert is already matched, so apprenticeship learning can stop.",
+        )
 
     x_star, _ = min_norm_point(diffs, solver=solver)
     if float(np.linalg.norm(x_star)) <= _REL_TOL * scale:
         w = _unit(x_star)
         # Any w has margin <= w . x* ~ 0 here; clamp so round-off cannot report a spurious positive margin.
-        return MarginSolution(w, min(_margin(w, diffs), 0.0), "infeasible",
-                              "The expert's feature expectations lie in the convex hull of the policies' (up to "
-                              "tolerance), so no w separates them; a mixture of the policies already matches the "
-                              "expert (see mixture_weights).")
+        return MarginSolution(
+            w,
+            min(_margin(w, diffs), 0.0),
+            "infeasible",
+            "The expert's feature expectations lie in the convex hull of the policies' (up to "
+            "tolerance), so no w separates them; a mixture of the policies already matches the "
+            "expert (see mixture_weights).",
+        )
 
     # The primal is solved on scaled diffs (unit max row norm) so ||w|| stays O(1/margin) rather than huge or tiny.
     scaled = diffs / scale
@@ -258,8 +278,12 @@ def max_margin_weights(mu_expert: ArrayLike, mu_policies: ArrayLike, solver: str
         # Both candidates should agree; keep whichever has the larger margin so solver noise can only help.
         w = max((_unit(w_primal), _unit(x_star)), key=lambda c: _margin(c, diffs))
         note = "primal QP solved."
-    return MarginSolution(w, _margin(w, diffs), "optimal",
-                          f"Separating direction found; {note} Duality check ||x*|| = {np.linalg.norm(x_star):.6g}.")
+    return MarginSolution(
+        w,
+        _margin(w, diffs),
+        "optimal",
+        f"Separating direction found; {note} Duality check ||x*|| = {np.linalg.norm(x_star):.6g}.",
+    )
 
 
 def mixture_weights(mu_expert: ArrayLike, mu_policies: ArrayLike, solver: str = "osqp") -> np.ndarray:
@@ -277,8 +301,9 @@ def mixture_weights(mu_expert: ArrayLike, mu_policies: ArrayLike, solver: str = 
     return lam
 
 
-def projection_step(mu_expert: ArrayLike, mu_bar: ArrayLike | None,
-                    mu_latest: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+def projection_step(
+    mu_expert: ArrayLike, mu_bar: ArrayLike | None, mu_latest: ArrayLike
+) -> tuple[np.ndarray, np.ndarray]:
     """One step of Abbeel-Ng's projection method.
 
     ``mu_bar_new`` is the orthogonal projection of ``mu_E`` onto the line through ``mu_bar`` and ``mu_latest``
@@ -292,15 +317,19 @@ def projection_step(mu_expert: ArrayLike, mu_bar: ArrayLike | None,
     mu_e = _as_vector(mu_expert, "mu_expert")
     latest = _as_vector(mu_latest, "mu_latest")
     if latest.size != mu_e.size:
-        raise MaxMarginError(f"mu_latest has dimension {latest.size} but mu_expert has {mu_e.size}; "
-                             "compute all feature expectations with the same feature map.")
+        raise MaxMarginError(
+            f"mu_latest has dimension {latest.size} but mu_expert has {mu_e.size}; "
+            "compute all feature expectations with the same feature map."
+        )
     if mu_bar is None:
         new_bar = latest.copy()
     else:
         bar = _as_vector(mu_bar, "mu_bar")
         if bar.size != mu_e.size:
-            raise MaxMarginError(f"mu_bar has dimension {bar.size} but mu_expert has {mu_e.size}; "
-                                 "pass the mu_bar returned by the previous projection_step.")
+            raise MaxMarginError(
+                f"mu_bar has dimension {bar.size} but mu_expert has {mu_e.size}; "
+                "pass the mu_bar returned by the previous projection_step."
+            )
         step = latest - bar
         denom = float(step @ step)
         # A new policy identical to mu_bar defines no line to project onto, so mu_bar stays where it is.

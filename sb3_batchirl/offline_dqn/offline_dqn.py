@@ -145,11 +145,23 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
         if env is not None:  # checked before SB3 sees the env: it would only assert
             check_discrete_actions(env.action_space, "the env's", "OfflineDDQN")
         super().__init__(
-            policy, env, learning_rate, batch_size=batch_size, tau=tau, gamma=gamma,  # type: ignore[arg-type]
-            target_update_interval=target_update_interval, exploration_initial_eps=0.0, exploration_final_eps=0.0,
-            max_grad_norm=max_grad_norm, tensorboard_log=tensorboard_log, policy_kwargs=policy_kwargs,  # type: ignore[arg-type]
-            verbose=verbose, seed=seed, device=device, _init_setup_model=False,
-        )  # fmt: skip
+            policy,  # type: ignore[arg-type]
+            env,  # type: ignore[arg-type]
+            learning_rate,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            target_update_interval=target_update_interval,
+            exploration_initial_eps=0.0,
+            exploration_final_eps=0.0,
+            max_grad_norm=max_grad_norm,  # type: ignore[arg-type]
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,  # type: ignore[arg-type]
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=False,
+        )
         self.reward_fn, self.behaviour = reward_fn, behaviour
         self.bcq_threshold, self.cql_alpha, self.behaviour_steps = bcq_threshold, cql_alpha, behaviour_steps
         self.behaviour_loss = float("nan")  # final cross-entropy of the BCQ behaviour fit
@@ -417,10 +429,24 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
         if callable(lr):
             lr = float(self.lr_schedule(self._current_progress_remaining))
             warnings.warn(f"learning_rate schedule saved as its current value {lr}", stacklevel=3)
-        names = ("batch_size", "gamma", "tau", "target_update_interval", "max_grad_norm", "behaviour",
-                 "bcq_threshold", "behaviour_steps", "cql_alpha", "validation_interval", "patience", "min_delta",
-                 "cpu_threads", "tensorboard_log",
-                 "verbose", "seed")  # fmt: skip
+        names = (
+            "batch_size",
+            "gamma",
+            "tau",
+            "target_update_interval",
+            "max_grad_norm",
+            "behaviour",
+            "bcq_threshold",
+            "behaviour_steps",
+            "cql_alpha",
+            "validation_interval",
+            "patience",
+            "min_delta",
+            "cpu_threads",
+            "tensorboard_log",
+            "verbose",
+            "seed",
+        )
         return {"learning_rate": float(lr), **{name: getattr(self, name) for name in names}}
 
     def _extra_tensor_state(self) -> dict[str, Any]:
@@ -434,10 +460,17 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
     def training_state(self) -> dict[str, Any]:
         """What a warm-started ``learn(..., reset_num_timesteps=False)`` depends on besides data and reward, as
         tensor state for a checkpoint: networks, optimizer, minibatch generator and step counters."""
-        counters = {"num_timesteps": int(self.num_timesteps), "n_updates": int(self._n_updates),
-                    "progress_remaining": float(self._current_progress_remaining)}  # fmt: skip
-        return {"policy": self.policy.state_dict(), "optimizer": self.policy.optimizer.state_dict(),
-                **self._extra_tensor_state(), **counters}  # fmt: skip
+        counters = {
+            "num_timesteps": int(self.num_timesteps),
+            "n_updates": int(self._n_updates),
+            "progress_remaining": float(self._current_progress_remaining),
+        }
+        return {
+            "policy": self.policy.state_dict(),
+            "optimizer": self.policy.optimizer.state_dict(),
+            **self._extra_tensor_state(),
+            **counters,
+        }
 
     def load_training_state(self, state: dict[str, Any]) -> None:
         """Continue from :meth:`training_state` output of a model with the same spaces and hyperparameters.
