@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from sb3_batchirl.benchmarks import bcq_support
+from benchmarks import bcq_support
 
 
 @pytest.mark.parametrize("threshold", [0.0, 1.0])

@@ -19,8 +19,8 @@ import yaml
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_batchirl import BatchIRL, cli, load_demonstrations, train, zoo_integration
-from sb3_batchirl.cli_commands import main_collect, main_enjoy, main_evaluate
-from sb3_batchirl.configs import load_config, parse_params
+from sb3_batchirl.cli.commands import main_collect, main_enjoy, main_evaluate
+from sb3_batchirl.cli.configs import load_config, parse_params
 
 ROOT = Path(__file__).resolve().parent.parent
 ENV = "MountainCar-v0"  # small bundled data: the fastest env to learn from
@@ -192,7 +192,7 @@ def test_run_command_errors_are_messages(workdir: Path, tmp_path: Path) -> None:
 def test_dispatcher_lists_every_command(capsys: pytest.CaptureFixture[str]) -> None:
     cli.main(["--help"])
     text = capsys.readouterr().out
-    for name in ("train", "collect", "evaluate", "enjoy", "quickstart", "experts", "data", "quality"):
+    for name in ("train", "collect", "evaluate", "enjoy", "quickstart", "experts", "data"):
         assert f"  {name} " in text
     with pytest.raises(SystemExit, match="unknown command 'trian'"):
         cli.main(["trian"])
@@ -216,6 +216,6 @@ def test_zoo_registration_and_zoo_enjoy(workdir: Path) -> None:
     out = _run(
         ["enjoy", "--algo", "batchirl", "--env", ENV, "-f", "logs", "--no-render", "-n", "250"],
         workdir,
-        module="sb3_batchirl.zoo_integration",
+        module="sb3_batchirl.cli.zoo_integration",
     )
     assert "Mean reward" in out.stdout

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_batchirl.benchmarks import clinical
-from sb3_batchirl.benchmarks.clinical_plots import reward_sentence
-from sb3_batchirl.benchmarks.methods import METHOD_NAMES, RandomPolicy, RunSpec, method_config
+from benchmarks import clinical
+from benchmarks.clinical_plots import reward_sentence
+from benchmarks.methods import METHOD_NAMES, RandomPolicy, RunSpec, method_config
 
 needs_sepsis = pytest.mark.skipif(importlib.util.find_spec("icu_sepsis") is None, reason="icu-sepsis not installed")
 TINY_IL = {"tril_kwargs": {"max_steps": 100, "eval_interval": 50}, "validation_fraction": clinical.INNER_VALIDATION}
@@ -86,7 +86,7 @@ def test_split_is_60_20_20_by_trajectory_and_disjoint(small) -> None:
     assert not (ids[0] & ids[1]) and not (ids[0] & ids[2]) and not (ids[1] & ids[2])
     assert set().union(*ids) == set(small.trajectory_ids.tolist())
     # The runners' own 75/25 split of the 80 % they get is exactly this train / validation split.
-    from sb3_batchirl.benchmarks.methods import _split
+    from benchmarks.methods import _split
 
     dev, test_again = clinical.dev_test_split(small, seed=1)
     np.testing.assert_array_equal(test_again.trajectory_ids, test.trajectory_ids)

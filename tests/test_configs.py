@@ -1,4 +1,4 @@
-"""zoo_configs/batchirl.yml and sb3_batchirl.configs: parsing, defaults, -params and every config error."""
+"""zoo_configs/batchirl.yml and sb3_batchirl.cli.configs: parsing, defaults, -params and every config error."""
 
 from __future__ import annotations
 
@@ -10,13 +10,15 @@ import pytest
 import torch as th
 import yaml
 
-from sb3_batchirl.configs import DEFAULT_CONFIG, batchirl_kwargs, load_config, parse_params, validate_config
+from sb3_batchirl.cli.configs import DEFAULT_CONFIG, batchirl_kwargs, load_config, parse_params, validate_config
+from sb3_batchirl.cli.zoo import read_yaml
+from sb3_batchirl.common.activations import resolve_activation
+from sb3_batchirl.common.kwargs_check import ConfigError
 from sb3_batchirl.dsfn.dsfn import DSFN
 from sb3_batchirl.irl.batch_irl import BatchIRL
 from sb3_batchirl.offline_dqn.offline_dqn import OfflineDDQN
 from sb3_batchirl.offline_dqn.policies import DEFAULT_NET_ARCH, OfflineQPolicy
 from sb3_batchirl.tril.tril import TRIL
-from sb3_batchirl.zoo import ConfigError, read_yaml, resolve_activation
 
 ENVS = ("CartPole-v1", "MountainCar-v0", "Acrobot-v1")
 

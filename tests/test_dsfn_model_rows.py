@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch as th
 
+from benchmarks.dsfn_iterates import simulator_model
 from sb3_batchirl import TRIL, BatchIRL, load_demonstrations
-from sb3_batchirl.benchmarks.dsfn_iterates import simulator_model
 from sb3_batchirl.data import DemonstrationBuffer
 from sb3_batchirl.dsfn import DSFN
 from sb3_batchirl.dsfn.model_rows import with_model_rows

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_batchirl.benchmarks.dsfn_accuracy import random_features
+from benchmarks.dsfn_accuracy import random_features
 from sb3_batchirl.data.bundled import load_demonstrations
 from sb3_batchirl.dsfn import DSFN
 from sb3_batchirl.dsfn.policies import TargetRule, policy_tables, reverse_linear_scan

@@ -11,9 +11,9 @@ from typing import Any
 import pytest
 import torch as th
 
-from sb3_batchirl.benchmarks import grid
-from sb3_batchirl.benchmarks.methods import RandomPolicy, RunSpec, method_config, run_method, score_policy
-from sb3_batchirl.benchmarks.plots import markdown_table, summarise
+from benchmarks import grid
+from benchmarks.methods import RandomPolicy, RunSpec, method_config, run_method, score_policy
+from benchmarks.plots import markdown_table, summarise
 from sb3_batchirl.data.bundled import load_demonstrations
 
 ENV = "MountainCar-v0"  # the smallest bundled data: 100 trajectories of at most 200 steps
@@ -190,7 +190,7 @@ def test_ray_backend_errors_clearly_when_missing(tmp_path: Path, monkeypatch: py
 
 def test_larger_sizes_use_a_generated_and_cached_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # Stand-ins keep it fast: "bundled" means at most 5 trajectories, and generation draws from the bundled file.
-    from sb3_batchirl.benchmarks import methods
+    from benchmarks import methods
     from sb3_batchirl.data import bundled
 
     calls: list[int] = []

@@ -31,10 +31,10 @@ from hypothesis import strategies as st
 from torch import nn
 
 from sb3_batchirl import BatchIRL
+from sb3_batchirl.cli.zoo import deep_merge, env_hyperparams, parse_overrides, read_yaml
 from sb3_batchirl.common.kwargs_check import allowed_keys, check_kwargs
 from sb3_batchirl.data import DemonstrationBuffer, Trajectory
 from sb3_batchirl.data.mimic import load_mimic_csv
-from sb3_batchirl.zoo import deep_merge, env_hyperparams, parse_overrides, read_yaml
 
 SCALE = float(os.environ.get("HOSTILE_EXAMPLES", "1"))
 DOCUMENTED = (ValueError, TypeError)

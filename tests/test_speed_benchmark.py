@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from sb3_batchirl.benchmarks import speed
+from benchmarks import speed
 
 
 def test_throughput_measures_every_update() -> None:

@@ -11,12 +11,12 @@ from gymnasium import spaces
 from stable_baselines3.common.env_util import make_vec_env
 from torch import nn
 
-from sb3_batchirl.benchmarks import transfer
-from sb3_batchirl.benchmarks import transfer_plots as results
+from benchmarks import transfer
+from benchmarks import transfer_plots as results
+from sb3_batchirl.common.kwargs_check import ConfigError
 from sb3_batchirl.data.bundled import load_demonstrations
 from sb3_batchirl.features import StateActionFeatures
 from sb3_batchirl.rewards import LearnedReward, LearnedRewardVecEnvWrapper
-from sb3_batchirl.zoo import ConfigError
 
 th.set_num_threads(1)  # the machine's cores are shared
 

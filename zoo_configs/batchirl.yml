@@ -4,7 +4,7 @@
 # this file documents every knob rather than tuning any. Nothing here is evaluated as code: activation and
 # optimizer names resolve through fixed lists, and a key or type the classes do not accept is an error.
 # Keys set on the command line instead: --demos (buffer), --seed, --device, --verbose, -tb.
-# rl_zoo3's own train.py (python -m sb3_batchirl.zoo_integration train) reads only the env's entry, not
+# rl_zoo3's own train.py (python -m sb3_batchirl.cli.zoo_integration train) reads only the env's entry, not
 # `default`: it then runs BatchIRL's class defaults, which are the values below.
 
 default:

@@ -1,5 +1,5 @@
 # Expert DQN hyperparameters, in rl-baselines3-zoo's format (hyperparams/dqn.yml).
-# `python -m sb3_batchirl.experts train --env <ID>` reads this file. `policy_kwargs` is a
+# `python -m sb3_batchirl.cli.experts train --env <ID>` reads this file. `policy_kwargs` is a
 # mapping here, not a string: nothing in these files is ever evaluated as code.
 CartPole-v1:
   n_timesteps: !!float 5e4

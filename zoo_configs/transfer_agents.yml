@@ -1,4 +1,4 @@
-# Online agents of the reward-transfer benchmark (python -m sb3_batchirl.benchmarks.transfer).
+# Online agents of the reward-transfer benchmark (python -m benchmarks.transfer).
 # Top level: the algorithm (`dqn`, `ppo`); below it rl-baselines3-zoo's format, one key per env id.
 # Values are rl-baselines3-zoo's tuned hyperparameters (hyperparams/dqn.yml and hyperparams/ppo.yml), transcribed,
 # not re-tuned: the agents are fixed, so a score measures the reward, not tuning on it. As in the zoo:

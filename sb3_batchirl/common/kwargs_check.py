@@ -17,6 +17,10 @@ from typing import Any
 from stable_baselines3.common.vec_env import VecEnv
 
 
+class ConfigError(ValueError):
+    """A config file or override is malformed (unknown key, wrong type, unknown env id)."""
+
+
 class KwargsError(ValueError):
     """A keyword argument is unknown or has the wrong type."""
 

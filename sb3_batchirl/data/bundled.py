@@ -66,7 +66,7 @@ def load_demonstrations(
 
 def generate_demonstrations(env_id: str, n_trajectories: int = 100, seed: int = 0) -> DemonstrationBuffer:
     """Roll out the bundled expert of ``env_id`` and measure a random policy's return beside it."""
-    from sb3_batchirl.experts import expert_meta, load_expert
+    from sb3_batchirl.data.experts import expert_meta, load_expert
 
     expert = load_expert(env_id)
     buffer = collect_demonstrations(expert, env_id, n_trajectories, deterministic=True, seed=seed)

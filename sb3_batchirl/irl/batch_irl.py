@@ -23,7 +23,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.common.utils import configure_logger
 
-from sb3_batchirl.common.offline import OfflineLearnMixin, check_discrete_actions, decode_policy_kwargs
+from sb3_batchirl.base_class import OfflineLearnMixin, check_discrete_actions, decode_policy_kwargs
 from sb3_batchirl.common.policies import action_probabilities
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.features import StateActionFeatures

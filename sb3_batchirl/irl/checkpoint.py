@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING, Any, TypeGuard
 import numpy as np
 import torch as th
 
-from sb3_batchirl.common.offline import encode_policy_kwargs
+from sb3_batchirl.base_class import encode_policy_kwargs
 from sb3_batchirl.common.save_util import ModelFileError, load_archive, save_archive, space_to_dict
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.irl.estimators import rebuild_feature_map

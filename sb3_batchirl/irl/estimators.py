@@ -8,10 +8,10 @@ from typing import Any
 import torch as th
 from gymnasium import spaces
 
+from sb3_batchirl.common.activations import resolve_activation
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.data.bundled import load_demonstrations
 from sb3_batchirl.features import StateActionFeatures
-from sb3_batchirl.zoo import resolve_activation
 
 ESTIMATORS = ("dsfn", "lstd_mu")
 FEATURES = ("tril", "handmade")

@@ -28,7 +28,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.utils import LinearSchedule, configure_logger
 from torch.nn import functional
 
-from sb3_batchirl.common.offline import (
+from sb3_batchirl.base_class import (
     OfflineLearnMixin,
     as_demonstration_buffer,
     check_discrete_actions,

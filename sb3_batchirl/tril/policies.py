@@ -23,8 +23,8 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs
 from torch import nn
 
+from sb3_batchirl.common.activations import resolve_activation
 from sb3_batchirl.common.preprocessing import flat_obs_dim, flatten_obs
-from sb3_batchirl.zoo import resolve_activation
 
 #: Activations whose outputs lie in [-1, 1], so ``||phi(s)||_2 <= sqrt(features_dim)``.
 BOUNDED_ACTIVATIONS = (nn.Tanh, nn.Hardtanh, nn.Softsign, nn.Sigmoid)
@@ -73,7 +73,7 @@ class StateEncoder(nn.Module):
     :param obs_dim: width of a flattened, preprocessed observation
     :param hidden_sizes: widths of the hidden layers before the feature layer
     :param features_dim: width ``d`` of ``phi(s)``
-    :param activation: activation name (see :func:`sb3_batchirl.zoo.resolve_activation`) or class
+    :param activation: activation name (see :func:`sb3_batchirl.cli.zoo.resolve_activation`) or class
     """
 
     def __init__(

@@ -20,6 +20,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.utils import get_device
 from torch import nn
 
+from sb3_batchirl.common.activations import resolve_activation
 from sb3_batchirl.common.preprocessing import flat_obs_dim
 from sb3_batchirl.common.save_util import ModelFileError, load_archive, save_archive, space_from_dict, space_to_dict
 from sb3_batchirl.common.training import torch_cpu_threads
@@ -27,7 +28,6 @@ from sb3_batchirl.common.type_aliases import DemoTensors
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.features import StateActionFeatures
 from sb3_batchirl.tril.policies import StateEncoder, TRILFeaturesExtractor, TRILNetwork, TRILPolicy
-from sb3_batchirl.zoo import resolve_activation
 
 _Data = tuple[th.Tensor, th.Tensor, th.Tensor]  # observations, 0-based actions, normalised next observations
 
@@ -50,7 +50,7 @@ class TRIL:
     :param tol: relative improvement of the validation loss that counts as progress (Table 2: 5e-3)
     :param hidden_sizes: trunk hidden layers
     :param features_dim: width of the feature layer ``phi(s)``
-    :param activation: activation name (see ``sb3_batchirl.zoo.ACTIVATIONS``)
+    :param activation: activation name (see ``sb3_batchirl.common.activations.ACTIVATIONS``)
     :param transition_hidden: width of the transition channel's hidden layer
     :param validation_fraction: share of trajectories split off when no validation buffer is given
     :param cpu_threads: torch intra-op threads while :meth:`learn` runs on CPU (restored afterwards); None

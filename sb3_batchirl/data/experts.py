@@ -1,0 +1,63 @@
+"""Expert DQN agents on disk: a JSON header plus policy weights, read back without unpickling.
+
+Experts are stored as a JSON header (env id, network, seed, measured return) plus the policy's
+``state_dict`` read back with ``torch.load(weights_only=True)``; SB3's own zip format would
+unpickle objects from the file, which we never do for data a user may have downloaded. Training
+them is the command line's job (``python -m sb3_batchirl experts train``).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import torch as th
+from stable_baselines3 import DQN
+
+#: Where the bundled experts and demonstrations live inside the package.
+ASSETS_DIR = Path(__file__).resolve().parent / "assets"
+
+#: Greedy mean return (over >= 50 episodes) an expert must reach to be accepted.
+EXPERT_THRESHOLDS: dict[str, float] = {
+    "CartPole-v1": 500.0,
+    "MountainCar-v0": -110.0,
+    "Acrobot-v1": -85.0,
+}
+
+
+def save_expert(model: DQN, path_stem: str | Path, meta: dict[str, Any]) -> None:
+    """Write ``<stem>.pth`` (policy weights) and ``<stem>.json`` (everything needed to rebuild)."""
+    stem = Path(path_stem)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    th.save(model.policy.state_dict(), stem.with_suffix(".pth"))
+    stem.with_suffix(".json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+
+
+def load_expert(env_id: str, path_stem: str | Path | None = None, device: str = "cpu") -> DQN:
+    """Rebuild an expert DQN from its JSON header and weights (bundled ones by default).
+
+    :raises FileNotFoundError: when no expert is stored for ``env_id``
+    """
+    stem = Path(path_stem) if path_stem is not None else ASSETS_DIR / f"{env_id}_expert"
+    header, weights = stem.with_suffix(".json"), stem.with_suffix(".pth")
+    if not header.is_file() or not weights.is_file():
+        raise FileNotFoundError(
+            f"no expert stored at {str(stem)!r} (.json + .pth); train one with "
+            f"`python -m sb3_batchirl.cli.experts train --env {env_id}`"
+        )
+    meta = json.loads(header.read_text())
+    if meta.get("env_id") != env_id:
+        raise ValueError(f"expert at {str(stem)!r} is for {meta.get('env_id')!r}, not {env_id!r}")
+    model = DQN("MlpPolicy", gym.make(env_id), policy_kwargs=meta["policy_kwargs"], buffer_size=1, device=device)
+    state = th.load(weights, map_location=device, weights_only=True)
+    model.policy.load_state_dict(state)
+    model.policy.set_training_mode(False)
+    return model
+
+
+def expert_meta(env_id: str, path_stem: str | Path | None = None) -> dict[str, Any]:
+    """The JSON header of a stored expert (bundled by default)."""
+    stem = Path(path_stem) if path_stem is not None else ASSETS_DIR / f"{env_id}_expert"
+    return dict(json.loads(stem.with_suffix(".json").read_text()))
