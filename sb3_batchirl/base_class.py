@@ -36,11 +36,13 @@ from stable_baselines3.common.utils import configure_logger
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_batchirl.common.activations import ACTIVATIONS, resolve_activation
+from sb3_batchirl.common.chunks import even_slices
 from sb3_batchirl.common.save_util import ModelFileError, load_archive, save_archive, space_from_dict, space_to_dict
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.data.io import DemonstrationFileError
 
 _ACTIVATION_NAMES = {cls: name for name, cls in ACTIVATIONS.items()}
+_REWARD_CHUNK = 1 << 18  # transitions per reward_fn call when relabelling big data
 
 
 class _NoStepEnv(gym.Env):
@@ -157,9 +159,16 @@ def relabel_rewards(
             raise ValueError("the buffer holds no rewards: pass reward_fn=(obs, actions) -> rewards")
         return th.as_tensor(buffer.flat()["rewards"], dtype=th.float32, device=device)
     flat = buffer.flat()
-    rewards = np.asarray(reward_fn(flat["observations"], flat["actions"]))
-    if rewards.shape != (n,) or not np.issubdtype(rewards.dtype, np.number):
-        raise ValueError(f"reward_fn must return {n} numbers of shape ({n},), got {rewards.dtype} {rewards.shape}")
+    obs, actions = flat["observations"], flat["actions"]
+    # A reward is a function of one (s, a): on big data it is asked a chunk at a time, which bounds the memory
+    # of what it computes on the way (the whole feature table phi(s, a) of 1e6 transitions is 260 MB).
+    chunks = [(obs[r], actions[r]) for r in even_slices(n, _REWARD_CHUNK)]
+    parts = [np.asarray(reward_fn(o, a)) for o, a in chunks]
+    for (o, _), part in zip(chunks, parts, strict=True):
+        if part.shape != (len(o),) or not np.issubdtype(part.dtype, np.number):
+            got = f"{part.dtype} {part.shape}" if len(parts) == 1 else f"{part.dtype} {part.shape} for {len(o)} of them"
+            raise ValueError(f"reward_fn must return {n} numbers of shape ({n},), got {got}")
+    rewards = parts[0] if len(parts) == 1 else np.concatenate(parts)
     if not np.all(np.isfinite(rewards)):
         bad = int(np.flatnonzero(~np.isfinite(rewards))[0])
         raise ValueError(f"reward_fn returned a non-finite reward ({rewards[bad]}) for transition {bad}")

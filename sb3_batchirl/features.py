@@ -12,6 +12,13 @@ import math
 import torch as th
 from torch import nn
 
+from sb3_batchirl.common.chunks import even_slices
+
+#: Rows per forward pass of the state features: a pass over millions of transitions keeps only one chunk's
+#: hidden activations alive (a (1e6, 128) float32 layer alone is 512 MB), and a row's result does not depend
+#: on the batch it is computed in.
+CHUNK_ROWS = 65_536
+
 
 class StateActionFeatures(nn.Module):
     """``phi(s, a)`` from a state feature module, for ``n_actions`` discrete actions.
@@ -41,8 +48,11 @@ class StateActionFeatures(nn.Module):
 
     @th.no_grad()
     def state(self, observations: th.Tensor) -> th.Tensor:
-        """Scaled state part: (B, state_dim)."""
-        return self.state_features(observations) * self.scale
+        """Scaled state part: (B, state_dim), computed ``CHUNK_ROWS`` rows at a time."""
+        if len(observations) <= CHUNK_ROWS:
+            return self.state_features(observations) * self.scale
+        rows = even_slices(len(observations), CHUNK_ROWS)
+        return th.cat([self.state_features(observations[r]) * self.scale for r in rows])
 
     @th.no_grad()
     def forward(self, observations: th.Tensor, actions: th.Tensor) -> th.Tensor:

@@ -144,10 +144,39 @@ def test_behaviour_steps_must_be_a_positive_integer(steps: Any) -> None:
         OfflineDDQN("MlpPolicy", _covering_buffer(), behaviour_steps=steps)
 
 
-@pytest.mark.parametrize(("given", "n", "want"), [(None, 500, 3000), (None, 100_000, 7813), (250, 100_000, 250)])
-def test_default_behaviour_fit_is_3000_steps_or_5_passes(given: Any, n: int, want: int) -> None:
+@pytest.mark.parametrize(
+    ("given", "n", "want"),
+    [
+        (None, 500, (3000, 64)),
+        (None, 100_000, (7813, 64)),  # ceil(5 * 100000 / 64)
+        (None, 384_000, (30_000, 64)),  # 5 passes in exactly 30000 minibatches
+        (None, 1_000_000, (30_000, 167)),  # the minibatch grows instead: ceil(5e6 / 30000)
+        (None, 10**8, (30_000, 512)),  # up to 8 x batch_size
+        (250, 10**6, (250, 64)),  # a given budget is kept as it is
+    ],
+)
+def test_default_behaviour_fit_is_5_passes_in_3000_to_30000_minibatches(
+    given: Any, n: int, want: tuple[int, int]
+) -> None:
     model = OfflineDDQN("MlpPolicy", _covering_buffer(), behaviour_steps=given, batch_size=64)
-    assert model.resolved_behaviour_steps(n) == want  # ceil(5 * 100000 / 64) = 7813
+    assert model.resolved_behaviour_budget(n) == want
+    assert model.resolved_behaviour_steps(n) == want[0]
+
+
+def test_the_rows_are_built_once_and_only_the_rewards_are_relabelled() -> None:
+    buffer = _covering_buffer()
+    model = OfflineDDQN("MlpPolicy", buffer, reward_fn=lambda o, a: np.zeros(len(a)), **FAST).learn(5)
+    packed, actions = model._data
+    before = packed.clone()
+    model.reward_fn = lambda o, a: np.asarray(a, dtype=np.float32) + 1.0
+    model.learn(5)
+    d = model.policy.obs_dim
+    assert model._data[0] is packed and model._data[1] is actions  # no second copy of the data
+    assert th.equal(packed[:, 2 * d], th.as_tensor(buffer.flat()["actions"] + 1.0, dtype=th.float32))
+    others = [c for c in range(packed.shape[1]) if c != 2 * d]
+    assert th.equal(packed[:, others], before[:, others])  # s, s', terminal and the BCQ mask are unchanged
+    model.set_buffer(buffer)
+    assert model._data is None  # new data: rebuilt at the next learn
 
 
 def test_cql_pushes_down_unseen_actions() -> None:

@@ -14,9 +14,13 @@ import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 
+from sb3_batchirl.common.chunks import even_slices
+
 __all__ = ["action_probabilities", "check_probabilities", "one_hot"]
 
 _ATOL = 1e-5  # rows of a probability table must sum to 1 within this
+#: Observations per policy call of :func:`action_probabilities`.
+CHUNK_ROWS = 65_536
 
 
 def one_hot(actions: Any, n_actions: int, batch: int) -> np.ndarray:
@@ -85,7 +89,8 @@ def _sb3_probabilities(policy: BasePolicy, observations: np.ndarray, n_actions: 
 def action_probabilities(
     policy: Any, observations: np.ndarray, n_actions: int, deterministic: bool = True
 ) -> np.ndarray:
-    """``pi(a | s)`` for a batch of raw observations, from one call to the policy.
+    """``pi(a | s)`` for a batch of raw observations, from one call to the policy per ``CHUNK_ROWS`` of them
+    (a policy acts on each state alone; on big data the chunks bound the memory of its forward passes).
 
     Supported kinds, tried in this order:
 
@@ -104,6 +109,13 @@ def action_probabilities(
     :raises TypeError: ``policy`` is none of the supported kinds
     """
     obs = np.asarray(observations)
+    if len(obs) > CHUNK_ROWS:
+        rows = even_slices(len(obs), CHUNK_ROWS)
+        return np.concatenate([_probabilities(policy, obs[r], n_actions, deterministic) for r in rows])
+    return _probabilities(policy, obs, n_actions, deterministic)
+
+
+def _probabilities(policy: Any, obs: np.ndarray, n_actions: int, deterministic: bool) -> np.ndarray:
     batch = len(obs)
     if hasattr(policy, "action_probabilities") and callable(policy.action_probabilities):
         return check_probabilities(policy.action_probabilities(obs), n_actions, batch)

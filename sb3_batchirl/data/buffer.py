@@ -276,6 +276,25 @@ class DemonstrationBuffer(ReplayBuffer):
         chosen = np.random.default_rng(seed).choice(self.n_trajectories, size=n_trajectories, replace=False)
         return self.select(np.sort(chosen))
 
+    def subsample_transitions(self, max_transitions: int, seed: int | None = 0) -> DemonstrationBuffer:
+        """Whole trajectories drawn without replacement (seeded) while they total at most ``max_transitions``, in
+        their original order (at least one, however long); the buffer itself when it holds no more than that.
+
+        :param max_transitions: most transitions to keep
+        :param seed: seed of the draw
+        """
+        if (
+            isinstance(max_transitions, bool)
+            or not isinstance(max_transitions, int | np.integer)
+            or max_transitions < 1
+        ):
+            raise ValueError(f"max_transitions must be a positive integer, got {max_transitions!r}")
+        if self.n_transitions <= max_transitions:
+            return self
+        order = np.random.default_rng(seed).permutation(self.n_trajectories)
+        kept = int(np.searchsorted(np.cumsum(self.trajectory_lengths()[order]), max_transitions, side="right"))
+        return self.select(np.sort(order[: max(kept, 1)]))
+
     def split(self, fractions: Sequence[float] = (0.7, 0.3), seed: int | None = 0) -> tuple[DemonstrationBuffer, ...]:
         """Split by trajectory into parts of the given fractions (70/30 by default, as in the paper).
 

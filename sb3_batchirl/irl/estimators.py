@@ -104,6 +104,16 @@ def rebuild_feature_map(
 EXPERT_DATA_DSFN: dict[str, Any] = {"support_weight": 1.0}
 
 
+#: DSFN trains on at most this many of the training transitions (whole trajectories, drawn with the run's seed)
+#: and checks its stopping rule on at most ``DSFN_MAX_VALIDATION_TRANSITIONS`` of the validation ones. Its SGD
+#: draws at most max_steps x batch_size = 1.6M rows, and stopping early far fewer (about 120k per evaluation on
+#: 2e5 transitions), while each of its per-transition tables costs d floats a row (264 bytes with TRIL's 66
+#: features) and each of its full passes grows with them: past these sizes more data cost memory and time and add
+#: little to the fit. Both keep every split of up to 1000 bundled trajectories whole (CartPole: 350k and 150k).
+DSFN_MAX_TRAIN_TRANSITIONS = 400_000
+DSFN_MAX_VALIDATION_TRANSITIONS = 150_000
+
+
 def make_estimator(
     kind: str,
     train: DemonstrationBuffer,
@@ -137,6 +147,9 @@ def make_estimator(
             # None (a config's "null") means "the default", here BatchIRL's, not DSFN's; with a model the rows
             # it adds value the untaken actions, and the one-deviation prior would pull against them
             kwargs = {**kwargs, **{k: v for k, v in EXPERT_DATA_DSFN.items() if kwargs.get(k) is None}}
+        draw = 0 if seed is None else seed  # the same draw when a run is resumed
+        train = train.subsample_transitions(DSFN_MAX_TRAIN_TRANSITIONS, seed=draw)
+        val = val.subsample_transitions(DSFN_MAX_VALIDATION_TRANSITIONS, seed=draw)
         return DSFN(train, feature_map, gamma=gamma, validation_buffer=val, seed=seed, device=device, **kwargs)
     if kind == "lstd_mu":
         from sb3_batchirl.baselines.lstd_mu import LSTDMu

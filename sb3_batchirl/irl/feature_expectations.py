@@ -15,6 +15,7 @@ import numpy as np
 import torch as th
 from torch import nn
 
+from sb3_batchirl.common.chunks import even_slices
 from sb3_batchirl.common.policies import action_probabilities
 from sb3_batchirl.common.preprocessing import obs_array_to_tensor
 from sb3_batchirl.data.buffer import DemonstrationBuffer
@@ -28,10 +29,17 @@ __all__ = [
 ]
 
 
+_CHUNK_ROWS = 1 << 18  # transitions per feature pass of mu_E: bounds its (rows, d) float64 table
+
+
+def _device(feature_map: nn.Module) -> th.device | None:
+    tensors = [*feature_map.parameters(), *feature_map.buffers()]
+    return tensors[0].device if tensors else None  # None: a parameter-free map, computed where its inputs are
+
+
 def _phi(feature_map: nn.Module, obs: th.Tensor, actions: th.Tensor) -> np.ndarray:
     """``phi(s, a)`` as float64 numpy, computed on the feature map's own device."""
-    tensors = [*feature_map.parameters(), *feature_map.buffers()]
-    device = tensors[0].device if tensors else th.device("cpu")
+    device = _device(feature_map) or obs.device
     with th.no_grad():
         return feature_map(obs.to(device), actions.to(device)).double().cpu().numpy()
 
@@ -48,14 +56,23 @@ def expert_feature_expectations(buffer: DemonstrationBuffer, feature_map: nn.Mod
     """
     if not 0.0 <= gamma <= 1.0:
         raise ValueError(f"gamma must be in [0, 1], got {gamma}")
-    data = buffer.to_tensors("cpu")
-    phi = _phi(feature_map, data.observations, data.actions)
-    lengths = buffer.trajectory_lengths()
-    # Time index of every transition within its own trajectory: global index minus its trajectory's start.
-    t = np.arange(buffer.n_transitions) - np.repeat(buffer.traj_starts, lengths)
-    discounted = phi * np.power(float(gamma), t)[:, None]
+    flat = buffer.flat()
+    device = _device(feature_map) or buffer.device
+    sums = []
+    # Whole trajectories at a time, about _CHUNK_ROWS transitions each: every sum is the one a single pass makes.
+    targets = [r.start for r in even_slices(buffer.n_transitions, _CHUNK_ROWS)]
+    bounds = np.unique(np.searchsorted(buffer.traj_starts, targets))
+    bounds = bounds[bounds < buffer.n_trajectories]
+    for first, last in zip(bounds, [*bounds[1:], buffer.n_trajectories], strict=True):
+        rows = slice(int(buffer.traj_starts[first]), int(buffer.traj_ends[last - 1]))
+        obs = obs_array_to_tensor(flat["observations"][rows], buffer.observation_space, device)
+        phi = _phi(feature_map, obs, th.as_tensor(flat["actions"][rows], device=device))
+        starts = buffer.traj_starts[first:last] - rows.start
+        # Time index of every transition within its own trajectory: its index minus its trajectory's start.
+        t = np.arange(len(phi)) - np.repeat(starts, buffer.trajectory_lengths()[first:last])
+        sums.append(np.add.reduceat(phi * np.power(float(gamma), t)[:, None], starts, axis=0))
     # mu_E: sum within each trajectory (reduceat over the starts), then mean over trajectories.
-    return np.add.reduceat(discounted, buffer.traj_starts, axis=0).mean(axis=0)
+    return np.concatenate(sums).mean(axis=0)
 
 
 def set_env_state(env: gym.Env, observation: np.ndarray) -> np.ndarray:

@@ -49,6 +49,13 @@ MIN_BEHAVIOUR_STEPS = 3000
 #: (350k transitions) 3000 left the mask under-fitted: with 30k steps (5.5 passes) the IRL policy's return on
 #: the two seeds that fell short rose from 354 and 476 to 476 and 500 (README, "Fig. 3 grid").
 BEHAVIOUR_PASSES = 5
+#: ...but at most this many minibatches (the 30k measured above): beyond ``MAX_BEHAVIOUR_STEPS * batch_size /
+#: BEHAVIOUR_PASSES`` transitions (384k at batch 64) the minibatch grows instead, so the fit's step count, and
+#: its time, stop growing with the data (1e6 transitions: 30k minibatches of 117 instead of 78k of 64)...
+MAX_BEHAVIOUR_STEPS = 30_000
+#: ...up to this multiple of ``batch_size``, which caps the samples the fit draws (30k x 512 at batch 64: about
+#: 2 passes over 7e6 transitions).
+MAX_BEHAVIOUR_BATCH_FACTOR = 8
 _CHUNK_BYTES = 64 * 2**20  # pre-gathered minibatches of one train() call stay under this
 
 
@@ -80,7 +87,9 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
         with Q (as discrete BCQ does) makes a BCQ update cost what a plain Double-DQN update costs. None: 3000, or
         5 passes over the data where those are more (from about 38k transitions on, at batch 64): a fixed 3000
         left the mask, which picks the action in most states, under-fitted on 1000 CartPole trajectories (see
-        ``BEHAVIOUR_PASSES``)
+        ``BEHAVIOUR_PASSES``); at most 30000, with minibatches grown past ``batch_size`` (to at most 8 times it) so
+        that 30000 of them still make 5 passes: the fit's cost stops growing with the data (see
+        :meth:`resolved_behaviour_budget`)
     :param cql_alpha: weight of the CQL term ``logsumexp_a Q(s, a) - Q(s, a_data)``
     :param validation_buffer: held-out transitions; if given, ``learn`` stops early on their greedy
         action-match error
@@ -190,17 +199,27 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
         self._val_data: tuple[th.Tensor, th.Tensor] | None = None
 
     def _prepare_data(self) -> tuple[th.Tensor, th.Tensor]:
-        """Put the buffer on the device once, as rows ``[s, s', r, terminal, BCQ mask of s']``, and relabel the
-        rewards (the mask columns only with ``behaviour="bcq"``; the behaviour fit happens here, the first time)."""
+        """Rows ``[s, s', r, terminal, BCQ mask of s']`` on the device, with freshly relabelled rewards.
+
+        The rows are built once per buffer (the mask columns only with ``behaviour="bcq"``; the behaviour fit
+        happens then, the first time): the behaviour network is frozen once fitted, so only the reward column
+        changes between ``learn`` calls, and it is rewritten in place (no second copy of the data).
+        """
         if self.buffer is None:
             raise ValueError("OfflineDDQN has no data: pass buffer=... (or call set_buffer) before learn()")
-        t = self.buffer.to_tensors(self.device)
-        self.policy.fit_observation_scale(t.observations)
-        columns = [t.observations, t.next_observations]
-        columns += [relabel_rewards(self.buffer, self.reward_fn, self.device)[:, None], t.terminals[:, None]]
-        if self.policy.behaviour_net is not None:
-            columns.append(self._next_state_mask(t.observations, t.actions, t.next_observations).float())
-        self._data = (th.cat(columns, dim=1).contiguous(), t.actions)
+        rewards = relabel_rewards(self.buffer, self.reward_fn, self.device)
+        if self._data is None:
+            t = self.buffer.to_tensors(self.device)
+            self.policy.fit_observation_scale(t.observations)
+            d, n = self.policy.obs_dim, len(t.actions)
+            width = 2 * d + 2 + (self.policy.n_actions if self.policy.behaviour_net is not None else 0)
+            packed = th.empty((n, width), device=self.device)
+            packed[:, :d], packed[:, d : 2 * d], packed[:, 2 * d + 1] = t.observations, t.next_observations, t.terminals
+            if self.policy.behaviour_net is not None:
+                packed[:, 2 * d + 2 :] = self._next_state_mask(t.observations, t.actions, t.next_observations)
+            self._data = (packed, t.actions)
+            del t
+        self._data[0][:, 2 * self.policy.obs_dim] = rewards
         return self._data
 
     def _next_state_mask(self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
@@ -208,19 +227,30 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
         with torch_cpu_threads(self.cpu_threads, self.device):
             if not bool(self.policy.behaviour_fitted):
                 lr = float(self.lr_schedule(1.0))
-                self.behaviour_loss = self.policy.fit_behaviour(
-                    obs, actions, self.resolved_behaviour_steps(len(obs)), self.batch_size, lr, self._generator
-                )
+                steps, batch = self.resolved_behaviour_budget(len(obs))
+                self.behaviour_loss = self.policy.fit_behaviour(obs, actions, steps, batch, lr, self._generator)
             with th.no_grad():
                 self.policy.set_training_mode(False)
                 masks = [self.policy.allowed_actions(chunk) for chunk in next_obs.split(65536)]
         return th.cat([m for m in masks if m is not None])
 
-    def resolved_behaviour_steps(self, n_transitions: int) -> int:
-        """``behaviour_steps``, or where None the default for ``n_transitions`` training transitions."""
+    def resolved_behaviour_budget(self, n_transitions: int) -> tuple[int, int]:
+        """(minibatches, minibatch size) of the BCQ behaviour fit on ``n_transitions`` training transitions.
+
+        A given ``behaviour_steps`` is used at ``batch_size``. The default makes ``BEHAVIOUR_PASSES`` passes in at
+        least ``MIN_BEHAVIOUR_STEPS`` and at most ``MAX_BEHAVIOUR_STEPS`` minibatches, growing the minibatch past
+        ``batch_size`` (up to ``MAX_BEHAVIOUR_BATCH_FACTOR`` times it) where the cap would cut the passes short.
+        """
         if self.behaviour_steps is not None:
-            return int(self.behaviour_steps)
-        return max(MIN_BEHAVIOUR_STEPS, math.ceil(BEHAVIOUR_PASSES * n_transitions / self.batch_size))
+            return int(self.behaviour_steps), self.batch_size
+        samples = BEHAVIOUR_PASSES * n_transitions
+        steps = min(MAX_BEHAVIOUR_STEPS, max(MIN_BEHAVIOUR_STEPS, math.ceil(samples / self.batch_size)))
+        batch = min(MAX_BEHAVIOUR_BATCH_FACTOR * self.batch_size, max(self.batch_size, math.ceil(samples / steps)))
+        return steps, batch
+
+    def resolved_behaviour_steps(self, n_transitions: int) -> int:
+        """Minibatches of the BCQ behaviour fit on ``n_transitions`` (see :meth:`resolved_behaviour_budget`)."""
+        return self.resolved_behaviour_budget(n_transitions)[0]
 
     # ----- model --------------------------------------------------------------------------------
     def _setup_model(self) -> None:
@@ -481,6 +511,7 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
             raise ValueError(f"the OfflineDDQN state was saved on {state['rng']['device_type']}, not this device")
         self.policy.load_state_dict(state["policy"])
         self.policy.optimizer.load_state_dict(state["optimizer"])
+        self._data = None  # its BCQ mask came from the behaviour network just replaced
         self._restore_extra_state(state)
         self.num_timesteps, self._n_updates = int(state["num_timesteps"]), int(state["n_updates"])
         self._current_progress_remaining = float(state["progress_remaining"])

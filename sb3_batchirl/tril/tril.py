@@ -30,6 +30,11 @@ from sb3_batchirl.features import StateActionFeatures
 from sb3_batchirl.tril.policies import StateEncoder, TRILFeaturesExtractor, TRILNetwork, TRILPolicy
 
 _Data = tuple[th.Tensor, th.Tensor, th.Tensor]  # observations, 0-based actions, normalised next observations
+#: Early stopping evaluates on at most this many validation transitions, evenly spaced: an evaluation costs a
+#: forward pass over them every ``eval_interval`` steps, which on big data outweighed the steps themselves, while
+#: the loss of 150k transitions is already an estimate whose noise is far below ``tol``. 150k keeps every split of
+#: up to 1000 CartPole trajectories (the largest bundled-data sizes measured) whole.
+MAX_VALIDATION_TRANSITIONS = 150_000
 
 
 class TRIL:
@@ -39,7 +44,8 @@ class TRIL:
 
     :param buffer: expert demonstrations (a ``DemonstrationBuffer``; a plain SB3 ``ReplayBuffer`` is converted)
     :param validation_buffer: held-out demonstrations for early stopping; None splits off
-        ``validation_fraction`` of ``buffer`` by trajectory
+        ``validation_fraction`` of ``buffer`` by trajectory. Evaluations use at most ``MAX_VALIDATION_TRANSITIONS``
+        (150k) of its transitions, evenly spaced
     :param transition_weight: lambda, weight of the transition MSE; 0 gives unregularised imitation ("IL")
     :param learning_rate: Adam learning rate
     :param adam_eps: Adam epsilon
@@ -119,7 +125,8 @@ class TRIL:
         train_t, val_t = train.to_tensors(self.device), val.to_tensors(self.device)
         self.network.normalizer.fit(train_t.observations)
         self._train_data = self._prepare(train_t)
-        self._val_data = self._prepare(val_t)
+        self._val_data = _evenly_spaced(self._prepare(val_t), MAX_VALIDATION_TRANSITIONS)
+        del train_t, val_t  # the prepared tensors are all that training keeps
         # Unseeded runs draw the minibatch seed from torch's global RNG, so set_random_seed() still governs them.
         self._generator = th.Generator(device=self.device)
         self._generator.manual_seed(self.seed if self.seed is not None else int(th.randint(2**62, ()).item()))
@@ -342,6 +349,12 @@ class TRIL:
         self.network.eval()
         self._train_data = self._val_data = None
         return self
+
+
+def _evenly_spaced(data: _Data, limit: int) -> _Data:
+    """Every k-th row of each tensor, k the smallest stride leaving at most ``limit`` rows (all rows if fewer)."""
+    stride = -(-len(data[0]) // limit)
+    return data if stride <= 1 else tuple(t[::stride].clone() for t in data)  # type: ignore[return-value]
 
 
 def _is_int(value: Any, minimum: int) -> bool:

@@ -1,0 +1,157 @@
+"""Scale: BatchIRL with default settings on the bundled CartPole-v1 trajectories tiled to N transitions.
+
+The 100 bundled expert trajectories (50k transitions) are repeated, whole trajectories at a time, until there
+are N transitions (the last copy cut by a time limit where N is not a multiple), so every size holds the same
+states in the same proportions and the score should not move with N. Each size runs in a fresh process, so its
+peak RSS (``ru_maxrss``) is its own: it reports ``learn()`` wall time, the whole run's time (data, learn,
+scoring), peak RSS, and the learned policy's greedy return on the simulator, normalised as
+``(R - R_random) / (R_expert - R_random)``. The 100-trajectory reference (50k transitions, the data untiled)
+runs first unless ``--no-reference``.
+
+    nice -n 10 python -m benchmarks.scale --sizes 200000 500000 1000000
+    nice -n 10 python -m benchmarks.scale --sizes 10000000 --no-reference --out-name scale_1e7.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import platform
+import resource
+import time
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch as th
+
+from sb3_batchirl.data.buffer import DemonstrationBuffer
+from sb3_batchirl.data.bundled import load_demonstrations
+
+ENV_ID = "CartPole-v1"
+RESULTS = Path("benchmarks/results/scale")
+
+
+def tiled(buffer: DemonstrationBuffer, n_transitions: int) -> DemonstrationBuffer:
+    """``buffer``'s trajectories repeated in order until ``n_transitions``; a cut last one ends by time limit.
+
+    :param buffer: the trajectories to repeat
+    :param n_transitions: transitions of the result (>= 1)
+    """
+    if n_transitions < 1:
+        raise ValueError(f"n_transitions must be >= 1, got {n_transitions}")
+    flat = buffer.flat()
+    copies = -(-n_transitions // buffer.n_transitions)
+
+    def tile(name: str) -> np.ndarray:
+        column = flat[name]
+        return np.concatenate([column] * copies)[:n_transitions]
+
+    truncations = tile("truncations")
+    terminations = tile("terminations")
+    truncations[-1] |= not terminations[-1]
+    return DemonstrationBuffer(
+        buffer.observation_space,
+        buffer.action_space,
+        observations=tile("observations"),
+        actions=tile("actions"),
+        next_observations=tile("next_observations"),
+        terminations=terminations,
+        truncations=truncations,
+        rewards=tile("rewards"),
+        env_id=buffer.env_id,
+        expert_return=buffer.expert_return,
+        random_return=buffer.random_return,
+    )
+
+
+def _peak_rss_mb() -> float:
+    scale = 1.0 if platform.system() == "Darwin" else 1024.0  # ru_maxrss: KiB on Linux, bytes on macOS
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * scale / 2**20
+
+
+def run_size(n_transitions: int | None, seed: int = 0, episodes: int = 20, verbose: int = 0) -> dict[str, Any]:
+    """One default BatchIRL run on the tiled data (None: the bundled 100 trajectories as they are).
+
+    Meant for a fresh process (see :func:`run_isolated`).
+    """
+    import gymnasium as gym
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    from sb3_batchirl.irl.batch_irl import BatchIRL
+
+    began = time.perf_counter()
+    th.set_num_threads(1)
+    bundled = load_demonstrations(ENV_ID)
+    buffer = bundled if n_transitions is None else tiled(bundled, n_transitions)
+    del bundled
+    rss_data = _peak_rss_mb()
+    learn_began = time.perf_counter()
+    model = BatchIRL("MlpPolicy", buffer, seed=seed, device="cpu", verbose=verbose).learn()
+    learn_seconds = time.perf_counter() - learn_began
+    env = gym.make(ENV_ID)
+    env.reset(seed=10_000 + seed)
+    ret, _ = evaluate_policy(model, env, n_eval_episodes=episodes, deterministic=True)
+    expert, random = float(buffer.expert_return or 500.0), float(buffer.random_return or 0.0)
+    return {
+        "transitions": buffer.n_transitions,
+        "trajectories": buffer.n_trajectories,
+        "learn_seconds": learn_seconds,
+        "seconds_per_iteration": [row.seconds for row in model.history],
+        "iterations": len(model.history) - 1,
+        "end_to_end_seconds": time.perf_counter() - began,
+        "peak_rss_mb": _peak_rss_mb(),
+        "rss_after_data_mb": rss_data,
+        "return": float(ret),  # type: ignore[arg-type]
+        "score": (float(ret) - random) / (expert - random),  # type: ignore[arg-type]
+        "seed": seed,
+    }
+
+
+def run_isolated(n_transitions: int | None, seed: int, verbose: int) -> dict[str, Any]:
+    """:func:`run_size` in a fresh spawned process, so the peak RSS is that run's alone."""
+    with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        return pool.submit(run_size, n_transitions, seed, 20, verbose).result()
+
+
+def print_table(rows: Sequence[dict[str, Any]]) -> None:
+    """The results as a table."""
+    print(f"{'transitions':>12}{'learn s':>9}{'total s':>9}{'iters':>6}{'peak RSS MB':>12}{'return':>8}{'score':>7}")
+    for r in rows:
+        print(
+            f"{r['transitions']:>12}{r['learn_seconds']:>9.1f}{r['end_to_end_seconds']:>9.1f}{r['iterations']:>6}"
+            f"{r['peak_rss_mb']:>12.0f}{r['return']:>8.1f}{r['score']:>7.3f}"
+        )
+
+
+def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
+    """Entry point."""
+    parser = argparse.ArgumentParser(
+        prog="python -m benchmarks.scale", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--sizes", type=int, nargs="*", default=[200_000, 500_000, 1_000_000])
+    parser.add_argument("--no-reference", action="store_true", help="skip the 100-trajectory reference run")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--verbose", type=int, default=1)
+    parser.add_argument("--out-dir", default=str(RESULTS))
+    parser.add_argument("--out-name", default="scale.json")
+    args = parser.parse_args(argv)
+    out = Path(args.out_dir) / args.out_name
+    out.parent.mkdir(parents=True, exist_ok=True)
+    sizes: list[int | None] = ([] if args.no_reference else [None]) + list(args.sizes)
+    rows: list[dict[str, Any]] = []
+    for n in sizes:
+        rows.append(run_isolated(n, args.seed, args.verbose))
+        print_table(rows[-1:])
+        meta = {"machine": platform.machine(), "cpu_count": multiprocessing.cpu_count(), "torch": th.__version__}
+        out.write_text(json.dumps({"environment": meta, "argv": list(argv or []), "rows": rows}, indent=1) + "\n")
+    print_table(rows)
+    print(f"wrote {out}")
+    return rows
+
+
+if __name__ == "__main__":
+    main()
