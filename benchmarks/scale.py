@@ -3,13 +3,14 @@
 The 100 bundled expert trajectories (50k transitions) are repeated, whole trajectories at a time, until there
 are N transitions (the last copy cut by a time limit where N is not a multiple), so every size holds the same
 states in the same proportions and the score should not move with N. Each size runs in a fresh process, so its
-peak RSS (``ru_maxrss``) is its own: it reports ``learn()`` wall time, the whole run's time (data, learn,
-scoring), peak RSS, and the learned policy's greedy return on the simulator, normalised as
-``(R - R_random) / (R_expert - R_random)``. The 100-trajectory reference (50k transitions, the data untiled)
-runs first unless ``--no-reference``.
+peak RSS (``ru_maxrss``) is its own: it reports ``learn()`` wall time and CPU time (the two agree on an idle
+machine; on a shared one the CPU time is what an idle core would take), the whole run's time (data, learn,
+scoring), peak RSS, the load average, and the learned policy's greedy return on the simulator (20 episodes),
+normalised as ``(R - R_random) / (R_expert - R_random)``. The 100-trajectory reference (50k transitions, the
+data untiled) runs first unless ``--no-reference``.
 
-    nice -n 10 python -m benchmarks.scale --sizes 200000 500000 1000000
-    nice -n 10 python -m benchmarks.scale --sizes 10000000 --no-reference --out-name scale_1e7.json
+    python -m benchmarks.scale --sizes 200000 500000 1000000
+    python -m benchmarks.scale --sizes 10000000 --no-reference --out-name scale_1e7.json
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing
+import os
 import platform
 import resource
 import time
@@ -89,9 +91,10 @@ def run_size(n_transitions: int | None, seed: int = 0, episodes: int = 20, verbo
     buffer = bundled if n_transitions is None else tiled(bundled, n_transitions)
     del bundled
     rss_data = _peak_rss_mb()
-    learn_began = time.perf_counter()
+    load_before = os.getloadavg()[0]
+    learn_began, cpu_began = time.perf_counter(), time.process_time()
     model = BatchIRL("MlpPolicy", buffer, seed=seed, device="cpu", verbose=verbose).learn()
-    learn_seconds = time.perf_counter() - learn_began
+    learn_seconds, learn_cpu = time.perf_counter() - learn_began, time.process_time() - cpu_began
     env = gym.make(ENV_ID)
     env.reset(seed=10_000 + seed)
     ret, _ = evaluate_policy(model, env, n_eval_episodes=episodes, deterministic=True)
@@ -100,6 +103,10 @@ def run_size(n_transitions: int | None, seed: int = 0, episodes: int = 20, verbo
         "transitions": buffer.n_transitions,
         "trajectories": buffer.n_trajectories,
         "learn_seconds": learn_seconds,
+        # CPU seconds of this (one-thread) process: what learn() takes on an idle core, whatever else the
+        # machine runs meanwhile; the wall time above also counts the waits for a core on a loaded machine.
+        "learn_cpu_seconds": learn_cpu,
+        "load_average": [load_before, os.getloadavg()[0]],
         "seconds_per_iteration": [row.seconds for row in model.history],
         "iterations": len(model.history) - 1,
         "end_to_end_seconds": time.perf_counter() - began,
@@ -119,11 +126,15 @@ def run_isolated(n_transitions: int | None, seed: int, verbose: int) -> dict[str
 
 def print_table(rows: Sequence[dict[str, Any]]) -> None:
     """The results as a table."""
-    print(f"{'transitions':>12}{'learn s':>9}{'total s':>9}{'iters':>6}{'peak RSS MB':>12}{'return':>8}{'score':>7}")
+    print(
+        f"{'transitions':>12}{'learn s':>9}{'learn CPU s':>12}{'total s':>9}{'iters':>6}{'peak RSS MB':>12}"
+        f"{'return':>8}{'score':>7}{'load':>6}"
+    )
     for r in rows:
         print(
-            f"{r['transitions']:>12}{r['learn_seconds']:>9.1f}{r['end_to_end_seconds']:>9.1f}{r['iterations']:>6}"
-            f"{r['peak_rss_mb']:>12.0f}{r['return']:>8.1f}{r['score']:>7.3f}"
+            f"{r['transitions']:>12}{r['learn_seconds']:>9.1f}{r['learn_cpu_seconds']:>12.1f}"
+            f"{r['end_to_end_seconds']:>9.1f}{r['iterations']:>6}{r['peak_rss_mb']:>12.0f}{r['return']:>8.1f}"
+            f"{r['score']:>7.3f}{max(r['load_average']):>6.1f}"
         )
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import mmap
 from pathlib import Path
 
 import numpy as np
@@ -287,3 +288,75 @@ def test_bad_rewards_and_ids(trajectories: list[Trajectory]) -> None:
     mixed = [trajectories[0], Trajectory(obs=trajectories[1].obs, acts=trajectories[1].acts, terminal=False)]
     with pytest.raises(ValueError, match="rewards for all or none"):
         DemonstrationBuffer.from_trajectories(mixed, BOX, ACTS)
+
+
+# ----- states stored once, memory-mapped buffers ------------------------------------------------
+def _mapped(array: np.ndarray) -> bool:
+    """Whether ``array`` reads a memory-mapped file (itself or through the views it was made from)."""
+    while array is not None:
+        if isinstance(array, np.memmap | mmap.mmap):
+            return True
+        array = array.base  # type: ignore[assignment]
+    return False
+
+
+def test_next_observations_are_a_view_indexed_as_sb3_indexes_them(
+    buffer: DemonstrationBuffer, trajectories: list[Trajectory]
+) -> None:
+    want = np.concatenate([t.obs[1:] for t in trajectories]).reshape(20, 1, 3)
+    view = buffer.next_observations
+    assert buffer.final_observations.shape == (4, 1, 3)  # the only states stored besides observations
+    np.testing.assert_array_equal(np.asarray(view), want)
+    rows = np.array([4, 0, 19, 9, 9, -1])
+    np.testing.assert_array_equal(view[rows, np.zeros(6, dtype=np.int64), :], want[rows, 0, :])  # SB3's sample
+    np.testing.assert_array_equal(view[rows, 0], want[rows, 0])
+    np.testing.assert_array_equal(view[3:12], want[3:12])
+    np.testing.assert_array_equal(view[want[:, 0, 0] > 0], want[want[:, 0, 0] > 0])
+    np.testing.assert_array_equal(view[19], want[19])
+    samples = buffer._get_samples(np.arange(20))
+    np.testing.assert_array_equal(samples.next_observations.numpy(), want[:, 0])
+    assert view.shape == (20, 1, 3) and len(view) == 20 and view.dtype == np.float32
+    with pytest.raises(TypeError, match="read-only"):
+        view[0] = 0.0
+    with pytest.raises(AttributeError, match="view of observations"):
+        buffer.next_observations = want
+    with pytest.raises(TypeError, match="fixed data"):
+        buffer.add(want[0], want[0], np.zeros(1), np.zeros(1), np.zeros(1), [{}])
+    with pytest.raises(IndexError):
+        view[np.array([20])]
+
+
+def test_final_observations_build_the_same_buffer(trajectories: list[Trajectory]) -> None:
+    arrays = _arrays(trajectories)
+    finals = np.stack([t.obs[-1] for t in trajectories])
+    direct = DemonstrationBuffer(BOX, ACTS, **{**arrays, "next_observations": None}, final_observations=finals)
+    for key in ("observations", "actions", "next_observations", "terminations", "truncations"):
+        np.testing.assert_array_equal(direct.flat()[key], arrays[key])
+    with pytest.raises(ValueError, match="exactly one of"):
+        DemonstrationBuffer(BOX, ACTS, **arrays, final_observations=finals)
+    with pytest.raises(ValueError, match="one row per trajectory"):
+        DemonstrationBuffer(BOX, ACTS, **{**arrays, "next_observations": None}, final_observations=finals[:2])
+
+
+def test_memory_mapped_buffer_samples_as_the_one_in_memory(buffer: DemonstrationBuffer, tmp_path: Path) -> None:
+    mapped = buffer.to_memmap(tmp_path / "demos")
+    assert _mapped(mapped.observations) and _mapped(mapped.actions) and _mapped(mapped.final_observations)
+    assert not mapped.observations.flags.writeable
+    for key in ("observations", "actions", "next_observations", "terminations", "truncations", "rewards"):
+        np.testing.assert_array_equal(mapped.flat()[key], buffer.flat()[key])
+    np.testing.assert_array_equal(mapped.trajectory_ids, buffer.trajectory_ids)
+    assert (mapped.env_id, mapped.has_rewards, mapped.metadata) == (buffer.env_id, True, buffer.metadata)
+    for key in ("observations", "actions", "next_observations", "rewards", "dones"):
+        np.random.seed(3)
+        want = getattr(buffer.sample(8), key)
+        np.random.seed(3)
+        np.testing.assert_array_equal(getattr(mapped.sample(8), key).numpy(), want.numpy())
+    again = DemonstrationBuffer.from_memmap(tmp_path / "demos")
+    np.testing.assert_array_equal(again.flat()["next_observations"], buffer.flat()["next_observations"])
+    with pytest.raises(FileExistsError, match="not empty"):
+        buffer.to_memmap(tmp_path / "demos")
+    with pytest.raises(FileNotFoundError, match=r"header\.json"):
+        DemonstrationBuffer.from_memmap(tmp_path)
+    (tmp_path / "demos" / "header.json").write_text('{"format": "other"}')
+    with pytest.raises(ValueError, match="not a memory-mapped DemonstrationBuffer"):
+        DemonstrationBuffer.from_memmap(tmp_path / "demos")

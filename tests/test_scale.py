@@ -3,6 +3,7 @@ the learners see leave every size up to the caps untouched (tiny data, chunk siz
 
 from __future__ import annotations
 
+import itertools
 from typing import Any
 
 import numpy as np
@@ -37,8 +38,8 @@ def test_even_slices_cover_the_rows_in_aligned_even_chunks(n: int, limit: int) -
     slices = even_slices(n, limit)
     sizes = [s.stop - s.start for s in slices]
     assert slices[0].start == 0 and slices[-1].stop == n
-    assert all(a.stop == b.start for a, b in zip(slices, slices[1:]))
-    assert len(slices) == -(-n // limit) or len(slices) < -(-n // limit)  # never more pieces than needed
+    assert all(a.stop == b.start for a, b in itertools.pairwise(slices))
+    assert len(slices) <= -(-n // limit)  # never more pieces than needed
     assert all(size % ALIGN == 0 for size in sizes[:-1]) and max(sizes) < limit + ALIGN
     assert even_slices(0, 5) == []
 

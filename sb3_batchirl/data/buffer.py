@@ -4,6 +4,11 @@ Transitions are stored in SB3's layout (``(N, 1, ...)`` arrays, ``full=True``), 
 and every SB3 consumer work unchanged. A trajectory that ends by termination sets ``dones``; one
 cut by a time limit sets ``dones`` *and* ``timeouts``, so ``sample()`` returns ``done = 0`` there
 and TD learners bootstrap through the cut, as they must.
+
+Each state is stored once: ``next_observations`` is a read-only view (:class:`NextObservations`) of
+``observations`` shifted by one, with each trajectory's final state kept in ``final_observations``. For data
+that do not fit in memory, :meth:`DemonstrationBuffer.to_memmap` writes the arrays to ``.npy`` files and
+:meth:`DemonstrationBuffer.from_memmap` maps them back, read-only: the same buffer, paged in as it is read.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ from sb3_batchirl.common.preprocessing import obs_array_to_tensor
 from sb3_batchirl.common.type_aliases import DemoTensors
 from sb3_batchirl.data.trajectory import Trajectory
 from sb3_batchirl.data.validation import check_actions, check_finite, check_flags, check_observations, check_spaces
+from sb3_batchirl.data.views import FlatArrays, NextObservations, final_states
 
 
 class DemonstrationBuffer(ReplayBuffer):
@@ -32,7 +38,7 @@ class DemonstrationBuffer(ReplayBuffer):
     :param observations: (N, *obs_shape) states ``s`` of every transition, trajectory after trajectory
     :param actions: (N,) integer actions
     :param next_observations: (N, *obs_shape) states ``s'``; inside a trajectory ``next_observations[i]``
-        must equal ``observations[i + 1]``
+        must equal ``observations[i + 1]``. None when ``final_observations`` is given instead
     :param terminations: (N,) True where ``s'`` is terminal; ends the trajectory
     :param truncations: (N,) True where a time limit (or the data) cut the episode after this transition;
         ends the trajectory without making ``s'`` terminal. Where both flags are set the end is terminal,
@@ -44,7 +50,12 @@ class DemonstrationBuffer(ReplayBuffer):
     :param random_return: a random policy's measured mean return, if known
     :param metadata: further JSON-able facts to keep with the data (saved with it)
     :param device: where ``sample()`` and :meth:`to_tensors` put tensors
+    :param final_observations: (n_trajectories, *obs_shape) the last ``s'`` of each trajectory, in place of
+        ``next_observations`` (every other ``s'`` is the next row's ``s``): states stored once, as in a file
     """
+
+    observations: np.ndarray  # (N, 1, *obs_shape) every s; may be a read-only memory map
+    final_observations: np.ndarray  # (n_trajectories, 1, *obs_shape) the last s' of each trajectory
 
     def __init__(
         self,
@@ -52,7 +63,7 @@ class DemonstrationBuffer(ReplayBuffer):
         action_space: spaces.Space,
         observations: np.ndarray,
         actions: np.ndarray,
-        next_observations: np.ndarray,
+        next_observations: np.ndarray | None,
         terminations: np.ndarray,
         truncations: np.ndarray,
         rewards: np.ndarray | None = None,
@@ -62,7 +73,9 @@ class DemonstrationBuffer(ReplayBuffer):
         random_return: float | None = None,
         metadata: dict[str, Any] | None = None,
         device: th.device | str = "auto",
+        final_observations: np.ndarray | None = None,
     ) -> None:
+        self._ready = False  # SB3's constructor sets next_observations, which is a view here
         check_spaces(observation_space, action_space)
         assert isinstance(action_space, spaces.Discrete)  # check_spaces raised otherwise
         acts = check_actions(actions, action_space)
@@ -70,11 +83,8 @@ class DemonstrationBuffer(ReplayBuffer):
         if n == 0:
             raise ValueError("no transitions given: a DemonstrationBuffer needs at least one trajectory")
         obs = check_observations(observations, observation_space)
-        next_obs = check_observations(next_observations, observation_space, "next_observations")
-        if len(obs) != n or len(next_obs) != n:
-            raise ValueError(
-                f"mismatched lengths: {len(obs)} observations, {n} actions, {len(next_obs)} next_observations"
-            )
+        if len(obs) != n:
+            raise ValueError(f"mismatched lengths: {len(obs)} observations, {n} actions")
         term = check_flags(terminations, "terminations", n)
         trunc = check_flags(truncations, "truncations", n) & ~term
         ends = term | trunc
@@ -87,21 +97,15 @@ class DemonstrationBuffer(ReplayBuffer):
         self.traj_ends = np.flatnonzero(ends) + 1
         self.traj_starts = np.concatenate([[0], self.traj_ends[:-1]])
         self.traj_terminated = term[self.traj_ends - 1].copy()
-        inner = np.setdiff1d(np.arange(n - 1), self.traj_ends - 1)
-        broken = inner[~_rows_equal(next_obs[inner], obs[inner + 1])]
-        if broken.size:
-            raise ValueError(
-                f"next_observations[{broken[0]}] differs from observations[{broken[0] + 1}] inside one trajectory: "
-                "mark the end of the trajectory there (terminations or truncations) or fix the order"
-            )
+        final = final_states(obs, next_observations, final_observations, ends, observation_space)
         self.trajectory_ids = _check_ids(trajectory_ids, len(self.traj_ends))
         self.has_rewards = rewards is not None
         rew = check_finite(rewards, "rewards", n) if rewards is not None else np.zeros(n, dtype=np.float32)
 
         super().__init__(n, observation_space, action_space, device=device, n_envs=1, handle_timeout_termination=True)
         self.observations = obs.reshape(n, 1, *self.obs_shape)
-        self.next_observations = next_obs.reshape(n, 1, *self.obs_shape)
-        self.actions = acts.reshape(n, 1, 1).astype(self.actions.dtype)
+        self.final_observations = final.reshape(len(final), 1, *self.obs_shape)
+        self.actions = acts.reshape(n, 1, 1).astype(self.actions.dtype, copy=False)
         self.rewards = rew.reshape(n, 1)
         self.dones = ends.astype(np.float32).reshape(n, 1)
         self.timeouts = trunc.astype(np.float32).reshape(n, 1)
@@ -110,6 +114,25 @@ class DemonstrationBuffer(ReplayBuffer):
         self.expert_return = None if expert_return is None else float(expert_return)
         self.random_return = None if random_return is None else float(random_return)
         self.metadata: dict[str, Any] = dict(metadata or {})
+        self._ready = True
+        self.__dict__.pop("_sb3_next_observations", None)  # SB3's (never written) allocation
+
+    @property  # type: ignore[override]
+    def next_observations(self) -> NextObservations | np.ndarray:
+        """``s'`` of every transition, (N, 1, *obs_shape): a read-only view of the stored states."""
+        if not self._ready:  # inside SB3's constructor, which sizes its own allocation
+            return self.__dict__["_sb3_next_observations"]
+        return NextObservations(self.observations, self.final_observations, self.traj_ends)
+
+    @next_observations.setter
+    def next_observations(self, value: np.ndarray) -> None:
+        if self._ready:
+            raise AttributeError("next_observations is a view of observations; build a new DemonstrationBuffer")
+        self.__dict__["_sb3_next_observations"] = value
+
+    def add(self, *args: Any, **kwargs: Any) -> None:
+        """Refused: a DemonstrationBuffer holds a fixed data set (build a new one to change it)."""
+        raise TypeError("a DemonstrationBuffer is fixed data: build a new one (e.g. from_trajectories) to add to it")
 
     # ----- counts and flat views -------------------------------------------------------------
     @property
@@ -129,18 +152,21 @@ class DemonstrationBuffer(ReplayBuffer):
         return int(self.action_space.n)
 
     def flat(self) -> dict[str, np.ndarray]:
-        """The transitions as flat arrays: observations, actions, next_observations, terminations, ..."""
+        """The transitions as flat arrays: observations, actions, next_observations, terminations, ...
+
+        ``next_observations`` is built (a copy) only when it is looked up."""
         ends = self.dones[:, 0] > 0
         trunc = self.timeouts[:, 0] > 0
         obs_shape = () if isinstance(self.observation_space, spaces.Discrete) else self.obs_shape
-        return {
-            "observations": self.observations.reshape(self.n_transitions, *obs_shape),
-            "actions": self.actions[:, 0, 0].astype(np.int64),
-            "next_observations": self.next_observations.reshape(self.n_transitions, *obs_shape),
-            "terminations": ends & ~trunc,
-            "truncations": trunc,
-            "rewards": self.rewards[:, 0],
-        }
+        n = self.n_transitions
+        return FlatArrays(
+            lambda: np.asarray(self.next_observations).reshape(n, *obs_shape),
+            observations=self.observations.reshape(n, *obs_shape),
+            actions=self.actions[:, 0, 0].astype(np.int64, copy=False),
+            terminations=ends & ~trunc,
+            truncations=trunc,
+            rewards=self.rewards[:, 0],
+        )
 
     def trajectory_lengths(self) -> np.ndarray:
         """(n_trajectories,) number of transitions of each trajectory."""
@@ -155,8 +181,9 @@ class DemonstrationBuffer(ReplayBuffer):
     def trajectories(self) -> Iterator[Trajectory]:
         """Iterate the trajectories in order."""
         flat = self.flat()
+        finals = self.final_observations.reshape(self.n_trajectories, *flat["observations"].shape[1:])
         for k, (start, end) in enumerate(zip(self.traj_starts, self.traj_ends)):
-            obs = np.concatenate([flat["observations"][start:end], flat["next_observations"][end - 1 : end]])
+            obs = np.concatenate([flat["observations"][start:end], finals[k : k + 1]])
             yield Trajectory(
                 obs=obs,
                 acts=flat["actions"][start:end],
@@ -252,12 +279,15 @@ class DemonstrationBuffer(ReplayBuffer):
         trunc = flat["truncations"][rows].copy()
         if cut_at is not None:
             trunc[cut_at] = True  # a cut made by splitting is a time-limit-like end: bootstrap through it
+        ends = rows[flat["terminations"][rows] | trunc]
+        finals = self.next_observations[ends]  # the view gives just those rows: no copy of every s'
         return DemonstrationBuffer(
             self.observation_space,
             self.action_space,
             observations=flat["observations"][rows],
             actions=flat["actions"][rows],
-            next_observations=flat["next_observations"][rows],
+            next_observations=None,
+            final_observations=finals.reshape(len(ends), *flat["observations"].shape[1:]),
             terminations=flat["terminations"][rows],
             truncations=trunc,
             rewards=flat["rewards"][rows] if self.has_rewards else None,
@@ -329,9 +359,9 @@ class DemonstrationBuffer(ReplayBuffer):
         """Every transition as tensors on ``device`` (default: the buffer's), for full-batch learners."""
         dev = th.device(device) if device is not None else self.device
         flat = self.flat()
-        next_actions = np.full(self.n_transitions, -1, dtype=np.int64)
-        inner = np.setdiff1d(np.arange(self.n_transitions), self.traj_ends - 1)
-        next_actions[inner] = flat["actions"][inner + 1]
+        next_actions = np.empty(self.n_transitions, dtype=np.int64)
+        next_actions[:-1] = flat["actions"][1:]
+        next_actions[self.traj_ends - 1] = -1  # s' ends its trajectory: no next action in the data
         return DemoTensors(
             observations=obs_array_to_tensor(flat["observations"], self.observation_space, dev),
             actions=th.as_tensor(flat["actions"], device=dev),
@@ -355,11 +385,30 @@ class DemonstrationBuffer(ReplayBuffer):
 
         return load_buffer(path, device=device)
 
+    def to_memmap(self, directory: str | Path, device: th.device | str | None = None) -> DemonstrationBuffer:
+        """Write the buffer as plain ``.npy`` arrays and a JSON header into ``directory``, and map it back.
 
-def _rows_equal(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    # reshape(0, -1) is ambiguous for empty arrays, so give the row width explicitly.
-    width = int(np.prod(a.shape[1:]))
-    return np.all(a.reshape(len(a), width) == b.reshape(len(b), width), axis=1)
+        The returned buffer reads its states and actions from those files as it needs them (the OS pages them in
+        and out), so data larger than memory can be held; it samples and converts exactly as this one.
+
+        :param directory: a new or empty folder
+        :param device: the returned buffer's device (default this one's)
+        """
+        from sb3_batchirl.data.memmap import write_memmap
+
+        write_memmap(self, directory)
+        return DemonstrationBuffer.from_memmap(directory, self.device if device is None else device)
+
+    @classmethod
+    def from_memmap(cls, directory: str | Path, device: th.device | str = "auto") -> DemonstrationBuffer:
+        """Map a folder written by :meth:`to_memmap`, read-only (nothing is unpickled).
+
+        :raises FileNotFoundError: the folder or one of its arrays is missing
+        :raises ValueError: its header or arrays are not a memory-mapped DemonstrationBuffer's
+        """
+        from sb3_batchirl.data.memmap import read_memmap
+
+        return cls(**read_memmap(directory), device=device)
 
 
 def _check_ids(ids: Sequence[int] | np.ndarray | None, n: int) -> np.ndarray:
