@@ -49,7 +49,8 @@ autoclass_content = "both"
 
 html_theme = "furo"
 html_title = f"sb3_batchirl {release}"
-html_static_path: list[str] = []
+html_static_path = ["_static"]
+html_css_files = ["tables.css"]
 
 # Docstrings write array shapes as numpy does, ``(B, *obs_shape)``; outside a literal, reST would read that ``*``
 # as the start of an emphasis. Escape a ``*`` before a ``...shape`` name, outside ``literal`` spans, before parsing.
