@@ -18,7 +18,8 @@ import torch as th
 import yaml
 from stable_baselines3.common.evaluation import evaluate_policy
 
-from sb3_batchirl import BatchIRL, cli, load_demonstrations, train, zoo_integration
+from sb3_batchirl import BatchIRL, cli, load_demonstrations
+from sb3_batchirl.cli import train, zoo_integration
 from sb3_batchirl.cli.commands import main_collect, main_enjoy, main_evaluate
 from sb3_batchirl.cli.configs import load_config, parse_params
 
