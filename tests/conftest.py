@@ -2,11 +2,20 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 from gymnasium import spaces
+from hypothesis import settings
 
 from sb3_batchirl.data import DemonstrationBuffer, Trajectory
+
+# Property tests draw the same examples on every run, so a CI run cannot fail by chance;
+# HYPOTHESIS_PROFILE=explore draws fresh ones when hunting for new failures.
+settings.register_profile("ci", derandomize=True, print_blob=True)
+settings.register_profile("explore", derandomize=False, print_blob=True)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 BOX = spaces.Box(low=-10.0, high=10.0, shape=(3,), dtype=np.float32)
 ACTS = spaces.Discrete(2)

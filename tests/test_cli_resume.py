@@ -62,6 +62,7 @@ def _rows(path: Path, drop: str = "seconds") -> list[dict[str, str]]:
         return [{k: v for k, v in row.items() if k != drop} for row in csv.DictReader(f)]
 
 
+@pytest.mark.slow
 def test_sigkill_mid_iteration_then_resume_matches_uninterrupted(tmp_path: Path) -> None:
     killed = tmp_path / "killed"
     proc = subprocess.Popen(

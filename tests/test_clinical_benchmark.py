@@ -136,6 +136,7 @@ def test_a_cheap_method_is_deterministic_given_its_seed() -> None:
 
 
 @needs_sepsis
+@pytest.mark.slow
 def test_quick_main_writes_table_json_and_figure(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     clinical.main(["--quick", "--out", str(tmp_path)])
     printed = capsys.readouterr().out

@@ -116,8 +116,10 @@ def _corrupt_observations(name: str, kw: dict[str, Any], k: int, inner: np.ndarr
     if name in ("nan_obs", "huge_obs", "inf_next_obs"):
         kw["observations"], kw["next_observations"] = obs, nxt = obs.astype(np.float64), nxt.astype(np.float64)
         (nxt if name == "inf_next_obs" else obs)[k] = {"nan_obs": np.nan, "huge_obs": 1e300}.get(name, np.inf)
-        if name == "huge_obs" and k - 1 in inner:
-            nxt[k - 1] = obs[k]  # keep the trajectory continuous: only the size of the value is hostile
+        # Keep the trajectory continuous (only the size of the value is hostile). After obs_wrong_shape the rows
+        # no longer match the next observations' shape, and the case is refused for that already.
+        if name == "huge_obs" and k - 1 in inner and obs.shape == nxt.shape:
+            nxt[k - 1] = obs[k]
     elif name == "obs_wrong_shape":
         kw["observations"] = obs.reshape(len(obs), -1)[:, :1].repeat(3, axis=1)[:, None]
     elif name in ("obs_strings", "obs_object_dtype"):

@@ -47,12 +47,14 @@ def test_notebooks_are_stored_without_outputs(name: str) -> None:
             assert not cell.outputs and cell.execution_count is None, "strip outputs before committing"
 
 
+@pytest.mark.slow
 def test_quickstart_notebook_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     text, images = _outputs(_execute("quickstart.ipynb", tmp_path, monkeypatch))
     assert "IRL iteration 1" in text and "PPO on R_w" in text and "PPO on true reward" in text
     assert images == 1, "the learned-reward plot"
 
 
+@pytest.mark.slow
 def test_clinical_notebook_runs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     if importlib.util.find_spec("icu_sepsis") is None:  # found, not imported: it imports the legacy gym
         pytest.skip("icu-sepsis is not installed: pip install --no-deps icu-sepsis")

@@ -10,6 +10,7 @@ import pytest
 from benchmarks import speed
 
 
+@pytest.mark.slow
 def test_throughput_measures_every_update() -> None:
     rates = speed.throughput(steps=20)
     assert set(rates) == {
@@ -35,6 +36,7 @@ def test_interleaved_rates_time_every_update_in_turn() -> None:
     assert calls == [("a", 2), ("b", 2)] + [("a", 7), ("b", 7)] * 3
 
 
+@pytest.mark.slow
 def test_main_writes_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "speed.json"
     speed.main(["--steps", "10", "--sizes", "--out", str(out)])

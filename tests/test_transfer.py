@@ -163,6 +163,7 @@ def test_a_row_in_the_csv_is_skipped(tmp_path) -> None:
     assert len(results.pending_jobs(jobs(scale=0.02), rows)) == len(grid)
 
 
+@pytest.mark.slow
 def test_quick_run_end_to_end_and_resume(tmp_path, capsys) -> None:
     out = tmp_path / "quick"
     argv = ["--quick", "--reward-modes", "state_action", "state_only+shaped", "--out", str(out)]
