@@ -1,0 +1,66 @@
+"""The docs' generated results pages: current with benchmarks/results/, and loud about a misplaced block."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _gen_results() -> ModuleType:
+    """Import docs/gen_results.py (a script beside the docs, not part of the package)."""
+    spec = importlib.util.spec_from_file_location("gen_results", ROOT / "docs" / "gen_results.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["gen_results"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_readme_is_short() -> None:
+    """The README is for users: at most 250 lines (the details live in docs/)."""
+    assert len((ROOT / "README.md").read_text().splitlines()) <= 250
+
+
+def test_committed_results_pages_are_current() -> None:
+    """Every committed docs/results/*.md is what the result files and the prose give today."""
+    gen = _gen_results()
+    assert gen.write_pages(check=True) == [], "run `python docs/gen_results.py` and commit docs/results/"
+
+
+def test_pages_hold_the_numbers_of_the_result_files() -> None:
+    """A figure on a page is the result file's: the grid's cell count and the speed benchmark's SB3 throughput."""
+    gen = _gen_results()
+    speed = gen._load("speed.json")
+    assert f"| {speed['throughput']['sb3_dqn_train']:.0f} | 1.00 |" in gen.render("speed")
+    runs = gen._rows("grid/runs.csv")
+    assert f"{len(runs)} runs in `runs.csv`" in gen.render("grid")
+
+
+def test_unknown_marker_and_unplaced_block_are_errors(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A marker with no block, or a block no marker places, stops the build instead of dropping a table."""
+    gen = _gen_results()
+    monkeypatch.setattr(gen, "PAGES", {"page": lambda: {"table": "| a |\n|---|\n| 1 |"}})
+    monkeypatch.setattr(gen, "TEXT", tmp_path)
+    (tmp_path / "page.md").write_text("# Page\n\n<!-- gen: table -->\n")
+    assert "| 1 |" in gen.render("page")
+    (tmp_path / "page.md").write_text("# Page\n\n<!-- gen: table -->\n<!-- gen: figure -->\n")
+    with pytest.raises(KeyError, match="no block 'figure'"):
+        gen.render("page")
+    (tmp_path / "page.md").write_text("# Page\n")
+    with pytest.raises(KeyError, match="does not place the blocks"):
+        gen.render("page")
+
+
+def test_block_in_a_list_item_keeps_its_indent(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A marker indented under a list item yields the block indented the same way, so the item continues."""
+    gen = _gen_results()
+    monkeypatch.setattr(gen, "PAGES", {"page": lambda: {"fact": "first line\nsecond line"}})
+    monkeypatch.setattr(gen, "TEXT", tmp_path)
+    (tmp_path / "page.md").write_text("- item\n  <!-- gen: fact -->\n")
+    assert gen.render("page").endswith("- item\n  first line\n  second line\n")
