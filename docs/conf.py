@@ -43,7 +43,6 @@ myst_heading_anchors = 3
 autodoc_default_options = {"members": True, "show-inheritance": True, "member-order": "bysource"}
 autodoc_typehints = "description"
 autodoc_typehints_description_target = "documented_params"
-autodoc_class_signature = "separated"
 autoclass_content = "both"
 # Optional extras (the ICU-Sepsis asset, rl_zoo3, minari, ray) are imported lazily; nothing needs mocking.
 
