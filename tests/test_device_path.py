@@ -166,6 +166,7 @@ def test_the_tracker_catches_what_an_accelerator_refuses(monkeypatch: pytest.Mon
     assert [v.split("(")[0] for v in tracker.violations] == ["add", "mul", "numpy", "randint"]
 
 
+@pytest.mark.slow
 def test_batch_irl_keeps_every_tensor_on_the_model_device(
     demos: DemonstrationBuffer, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:

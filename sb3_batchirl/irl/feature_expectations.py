@@ -127,7 +127,8 @@ def _rollout_batch(
         probs = action_probabilities(policy, obs[live], n_actions, deterministic)
         # Inverse-CDF sampling from each row; one-hot rows give the greedy action exactly.
         acts = np.minimum((probs.cumsum(axis=1) < rng.random((len(live), 1))).sum(axis=1), n_actions - 1)
-        phi = _phi(feature_map, obs_array_to_tensor(obs[live], space, th.device("cpu")), th.as_tensor(acts))
+        device = _device(feature_map) or th.device("cpu")  # a parameter-free map computes on the host
+        phi = _phi(feature_map, obs_array_to_tensor(obs[live], space, device), th.as_tensor(acts, device=device))
         totals = np.zeros((len(envs), phi.shape[1])) if totals is None else totals
         totals[live] += discount * phi  # sum_t gamma^t phi(s_t, a_t), time-limit ends included
         lengths[live] += 1
