@@ -53,15 +53,23 @@ class LearnedReward:
         self._w = th.as_tensor(w, dtype=th.float32, device=self.device)
 
     def __call__(self, observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        """Rewards of (B, *obs_shape) observations and (B,) actions, as a (B,) float32 array."""
-        obs = obs_array_to_tensor(np.asarray(observations), self.observation_space, self.device)
+        """Rewards of (B, *obs_shape) observations and (B,) actions, as a (B,) float32 array; one observation
+        with one action (``reward(obs[0], actions[0])``) gives one float32."""
+        raw = np.asarray(observations)
+        single = raw.shape == tuple(self.observation_space.shape or ()) and np.ndim(actions) == 0
+        obs = obs_array_to_tensor(raw[None] if single else raw, self.observation_space, self.device)
         acts = th.as_tensor(np.asarray(actions).reshape(-1), device=self.device).long()
         if acts.shape[0] != obs.shape[0]:
-            raise ValueError(f"got {obs.shape[0]} observations but {acts.shape[0]} actions")
+            shape = ", ".join(map(str, self.observation_space.shape or ()))
+            raise ValueError(
+                f"got {obs.shape[0]} observations but {acts.shape[0]} actions: pass a batch of observations of shape "
+                f"(B, {shape}) with B actions, or one observation of shape ({shape}) with one action"
+            )
         if acts.numel() and (acts.min() < 0 or acts.max() >= self.feature_map.n_actions):
             raise ValueError(f"actions must be in [0, {self.feature_map.n_actions})")
         with th.no_grad():
-            return (self.feature_map(obs, acts) @ self._w).cpu().numpy().astype(np.float32)
+            rewards = (self.feature_map(obs, acts) @ self._w).cpu().numpy().astype(np.float32)
+        return rewards[0] if single else rewards
 
     def all_actions(self, observations: np.ndarray) -> np.ndarray:
         """Rewards of every action: (B, n_actions)."""

@@ -1,6 +1,7 @@
 """``python -m sb3_batchirl <command>`` (also installed as ``sb3-batchirl``): one entry point for every job.
 
-Each command lives in its own module and is imported only when it runs, so ``--help`` stays fast.
+Each command lives in its own module and is imported only when it runs, so ``--help`` stays fast. User errors
+end a command with one line (``--debug`` shows the traceback; see :mod:`sb3_batchirl.cli.common`).
 """
 
 from __future__ import annotations
@@ -8,9 +9,11 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable
 
+from sb3_batchirl.cli.common import run_command
+
 #: command -> (module, entry function, one-line help)
 COMMANDS: dict[str, tuple[str, str, str]] = {
-    "train": ("sb3_batchirl.cli.train", "main", "train BatchIRL from zoo_configs/batchirl.yml into logs/batchirl/"),
+    "train": ("sb3_batchirl.cli.train", "main", "train BatchIRL from the shipped batchirl.yml into logs/batchirl/"),
     "collect": ("sb3_batchirl.cli.commands", "main_collect", "roll out an expert or a saved model into a .npz"),
     "evaluate": ("sb3_batchirl.cli.commands", "main_evaluate", "mean true return of a saved run on the simulator"),
     "enjoy": ("sb3_batchirl.cli.commands", "main_enjoy", "watch (or record) a saved run episode by episode"),
@@ -30,7 +33,8 @@ def usage() -> str:
     return (
         "usage: python -m sb3_batchirl <command> [options]\n\ncommands:\n"
         + "\n".join(lines)
-        + "\n\n`python -m sb3_batchirl <command> --help` lists a command's options."
+        + "\n\n`python -m sb3_batchirl <command> --help` lists a command's options and defaults;"
+        + "\nerrors print one line, and --debug after any command shows the traceback."
     )
 
 
@@ -48,4 +52,4 @@ def main(argv: list[str] | None = None) -> None:
     module_name, function, _ = COMMANDS[args[0]]
     module = __import__(module_name, fromlist=[function])
     entry: Callable[[list[str]], None] = getattr(module, function)
-    entry(args[1:])
+    run_command(args[0], entry, args[1:])

@@ -2,10 +2,12 @@
 
     python -m sb3_batchirl collect --env MountainCar-v0 --n-trajectories 20 --out mc_20.npz
     python -m sb3_batchirl evaluate --env MountainCar-v0 -f logs --n-episodes 20
-    python -m sb3_batchirl enjoy --env MountainCar-v0 -f logs --exp-id 2 --no-render --n-episodes 1
+    python -m sb3_batchirl enjoy --env MountainCar-v0 -f logs --exp-id 1 --no-render --n-episodes 1
 
 ``evaluate`` and ``enjoy`` find ``<folder>/<algo>/<env>_<id>/<env>.zip`` as the zoo's ``enjoy.py`` does
-(``--exp-id 0``: the latest run). Model files are read without unpickling anything.
+(``--exp-id 0``: the latest finished run). Model files are read without unpickling anything. ``enjoy``
+renders when it can; without pygame (or another rendering dependency) it says so in one line and runs
+unrendered.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import sys
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -20,7 +23,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from sb3_batchirl.cli.train import ALGO, NUM_THREADS_HELP, latest_run_id, set_num_threads
+from sb3_batchirl.cli.common import check_env_id, make_parser
+from sb3_batchirl.cli.runs import INCOMPLETE, latest_run_id
+from sb3_batchirl.cli.train import ALGO, NUM_THREADS_HELP, set_num_threads
 from sb3_batchirl.cli.zoo import parse_overrides
 from sb3_batchirl.common.kwargs_check import ConfigError
 
@@ -80,6 +85,9 @@ def run_path(folder: str, algo: str, env_id: str, exp_id: int) -> Path:
     run_dir = log_path / f"{env_id}_{exp_id}" if exp_id > 0 else log_path
     model = run_dir / f"{env_id}.zip"
     if not model.is_file():
+        unfinished = run_dir.with_name(run_dir.name + INCOMPLETE)
+        if exp_id > 0 and unfinished.is_dir():
+            raise SystemExit(f"run {exp_id} has no model yet ({unfinished}: running, or crashed; see --resume)")
         raise SystemExit(f"no model at {model}")
     return model
 
@@ -90,20 +98,25 @@ def make_env(env_id: str, render: bool, record: Path | None, env_kwargs: dict[st
         raise SystemExit("--record needs moviepy for gymnasium's RecordVideo: pip install moviepy")
     render_mode = "rgb_array" if record is not None else ("human" if render else None)
     env = gym.make(env_id, render_mode=render_mode, **env_kwargs)
+    if render_mode == "human":
+        try:  # human rendering starts on the first reset, and needs pygame for gymnasium's own envs
+            env.reset()
+        except gym.error.DependencyNotInstalled as err:
+            env.close()
+            print(f"cannot render {env_id} ({' '.join(str(err).split())}): running without rendering", file=sys.stderr)
+            env = gym.make(env_id, **env_kwargs)
     if record is not None:
         env = gym.wrappers.RecordVideo(env, str(record), episode_trigger=lambda _: True, name_prefix=env_id)
     return env
 
 
 def _reset(env: gym.Env, seed: int | None) -> Any:
-    try:
-        return env.reset(seed=seed)[0]
-    except gym.error.DependencyNotInstalled as err:  # rendering classic control needs pygame
-        raise SystemExit(f"cannot render {env.spec.id if env.spec else 'the env'}: {err}; or use --no-render") from None
+    return env.reset(seed=seed)[0]
 
 
 def load_run(args: argparse.Namespace) -> tuple[Any, gym.Env, Path]:
     """The saved model of the chosen run, loaded with the env it will act in (spaces are checked)."""
+    check_env_id(args.env)
     path = run_path(args.folder, args.algo, args.env, args.exp_id)
     record = path.parent / "videos" if args.record else None
     env = make_env(args.env, args.render, record, parse_overrides(args.env_kwargs))
@@ -152,8 +165,14 @@ def enjoy(args: argparse.Namespace) -> list[float]:
 def collect(args: argparse.Namespace) -> Path:
     """Roll out the bundled expert (or ``--model``) and save the demonstrations as ``.npz``."""
     from sb3_batchirl.data.collect import collect_demonstrations, random_return
-    from sb3_batchirl.data.experts import load_expert
+    from sb3_batchirl.data.experts import EXPERT_THRESHOLDS, load_expert
 
+    check_env_id(args.env)
+    if args.model is None and args.env not in EXPERT_THRESHOLDS:
+        raise SystemExit(
+            f"no bundled expert for {args.env!r} (bundled: {sorted(EXPERT_THRESHOLDS)}); pass --model: a saved "
+            "BatchIRL/OfflineDDQN/TRIL .zip or an expert's .json + .pth stem"
+        )
     policy = load_expert(args.env) if args.model is None else load_policy(args.model, args.env)
     buffer = collect_demonstrations(
         policy, args.env, args.n_trajectories, deterministic=args.deterministic, seed=args.seed
@@ -173,13 +192,15 @@ def collect(args: argparse.Namespace) -> Path:
 
 
 def _run_parser(prog: str, description: str, n_episodes: int, render: bool) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=f"python -m sb3_batchirl {prog}", description=description)
+    parser = make_parser(prog, description)
     parser.add_argument("--env", default="CartPole-v1", help="env id")
     parser.add_argument("-f", "--folder", "--log-folder", dest="folder", default="logs", help="log folder")
     parser.add_argument("--algo", default=ALGO, choices=sorted(ALGO_KINDS), help="algorithm folder")
     parser.add_argument("--exp-id", type=int, default=0, help="run id (0: latest, -1: no run folder)")
     parser.add_argument("--n-episodes", type=int, default=n_episodes, help="episodes to run")
-    parser.add_argument("--render", action=argparse.BooleanOptionalAction, default=render, help="human rendering")
+    parser.add_argument(
+        "--render", action=argparse.BooleanOptionalAction, default=render, help="human rendering (needs pygame)"
+    )
     parser.add_argument("--record", action="store_true", help="save videos to <run>/videos (needs moviepy)")
     parser.add_argument(
         "--deterministic",
@@ -195,11 +216,11 @@ def _run_parser(prog: str, description: str, n_episodes: int, render: bool) -> a
 
 
 def _collect_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m sb3_batchirl collect", description=COLLECT_DESCRIPTION)
+    parser = make_parser("collect", COLLECT_DESCRIPTION)
     parser.add_argument("--env", default="CartPole-v1", help="env id")
     parser.add_argument("--n-trajectories", type=int, default=10, help="episodes to record")
     parser.add_argument("--seed", type=int, default=0, help="seed of the first reset")
-    parser.add_argument("--out", default=None, help="output .npz (default <env>_<n>_demos.npz)")
+    parser.add_argument("--out", default=None, help="output .npz (None: <env>_<n>_demos.npz)")
     parser.add_argument("--model", default=None, help="a BatchIRL/OfflineDDQN/TRIL .zip or an expert .json stem")
     parser.add_argument("--deterministic", action=argparse.BooleanOptionalAction, default=True, help="greedy")
     parser.add_argument("--random-episodes", type=int, default=100, help="episodes for the random baseline (0: none)")

@@ -9,6 +9,7 @@ Strings are never evaluated; activation and optimizer names resolve through fixe
 from __future__ import annotations
 
 import copy
+import difflib
 import inspect
 import math
 import types
@@ -283,7 +284,55 @@ def load_config(
         if not isinstance(entry, Mapping):
             raise ConfigError(f"{path}: entry {name!r} must be a mapping of hyperparameters, got {entry!r}")
     merged = deep_merge(deep_merge(entries["default"], entries[env_id]), overrides or {})
+    if overrides:
+        check_override_keys(overrides, str(merged.get("estimator", "dsfn")))
     return validate_config(merged, where=f"{path}: {env_id}")
+
+
+def _nested_key_hint(key: str, estimator: str) -> str:
+    """`` (did you mean solver_kwargs.learning_rate?)`` when ``key`` is a key of a nested mapping, or a close match."""
+    targets = _nested_targets(estimator)
+    order = ["solver_kwargs", *(s for s in targets if s != "solver_kwargs")]  # the solver's first: BatchIRL's MDP
+    sections = [
+        f"{section}.{key}"
+        for section in order
+        if key in allowed_keys(targets[section][0], exclude=tuple(targets[section][1]))
+    ]
+    if sections:
+        return f" (did you mean {' or '.join(sections)}?)"
+    return ""
+
+
+def check_override_keys(overrides: Mapping[str, Any], estimator: str = "dsfn") -> None:
+    """Blame an unknown ``-params`` key on ``-params`` (not the file), with the nested key it may have meant.
+
+    :raises ConfigError: for a top-level key BatchIRL does not take or a nested key its target does not take
+    """
+    from sb3_batchirl.irl.batch_irl import BatchIRL
+
+    known = sorted({*allowed_keys(BatchIRL, exclude=tuple(CLI_KEYS)), *ZOO_KEYS})
+    targets = _nested_targets(estimator)
+    for key, value in overrides.items():
+        if key in CLI_KEYS:
+            raise ConfigError(f"-params: key {key!r} cannot be set with -params (use {CLI_KEYS[key]})")
+        if key not in known:
+            hint = _nested_key_hint(key, estimator) or _close(key, known)
+            raise ConfigError(f"-params: unknown key {key!r}{hint}; allowed top-level keys: {known}")
+        if key in targets and isinstance(value, Mapping):
+            func, excluded = targets[key]
+            allowed = sorted(allowed_keys(func, exclude=tuple(excluded)))
+            for sub in value:
+                if sub in excluded:
+                    raise ConfigError(f"-params: key {key}.{sub} cannot be set ({excluded[sub]})")
+                if sub not in allowed:
+                    raise ConfigError(
+                        f"-params: unknown key {sub!r} in {key}{_close(sub, allowed)}; allowed keys: {allowed}"
+                    )
+
+
+def _close(key: str, candidates: list[str]) -> str:
+    match = difflib.get_close_matches(key, candidates, n=1)
+    return f" (did you mean {match[0]}?)" if match else ""
 
 
 def parse_params(items: list[str] | None) -> dict[str, Any]:

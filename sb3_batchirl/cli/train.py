@@ -4,8 +4,9 @@
 
 A run writes ``<log-folder>/batchirl/<env>_<id>/``: ``<env>.zip`` (the model), ``<env>/config.yml`` (the
 merged hyperparameters), ``<env>/args.yml`` (the command-line arguments), ``<env>/command.txt``,
-``reward_weights.csv`` (the chosen ``w``) and ``history.csv`` (one row per IRL iteration). ``<id>``
-increments as the zoo's does.
+``reward_weights.csv`` (the chosen ``w``, by feature name) and ``history.csv`` (one row per IRL iteration).
+``<id>`` increments as the zoo's does; until the model is written the folder is ``<env>_<id>.incomplete``
+(see :mod:`sb3_batchirl.cli.runs`).
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import csv
-import glob
 import importlib.util
 import os
 import sys
@@ -24,7 +24,9 @@ from typing import Any
 import numpy as np
 import yaml
 
+from sb3_batchirl.cli.common import make_parser
 from sb3_batchirl.cli.configs import DEFAULT_CONFIG, batchirl_kwargs, load_config, parse_params
+from sb3_batchirl.cli.runs import INCOMPLETE, final_dir, finish_run, new_run_dir
 from sb3_batchirl.common.activations import ACTIVATIONS
 from sb3_batchirl.common.kwargs_check import ConfigError
 from sb3_batchirl.data.buffer import DemonstrationBuffer
@@ -35,6 +37,7 @@ CHECKPOINT = "checkpoint.zip"  # written after TRIL and after every IRL iteratio
 HISTORY_COLUMNS = ("iteration", "policy", "distance", "val_accuracy", "margin", "qp_status", "seconds")
 DESCRIPTION = "Train BatchIRL from a zoo-style config; write the run in the zoo's log layout."
 NUM_THREADS_HELP = "torch threads (-1: torch's default); 1 is fastest for these small networks, on a busy CPU by far"
+PROGRESS_HELP = "bars for TRIL, DSFN and the solver with an ETA, and for the IRL iterations (shown at --verbose 1)"
 
 
 def set_num_threads(n_threads: int) -> None:
@@ -43,25 +46,6 @@ def set_num_threads(n_threads: int) -> None:
         import torch as th
 
         th.set_num_threads(n_threads)
-
-
-def latest_run_id(log_path: str | Path, env_id: str) -> int:
-    """Greatest ``<id>`` of the ``<env>_<id>`` folders in ``log_path`` (0 if none), as the zoo counts."""
-    best = 0
-    for path in glob.glob(os.path.join(glob.escape(str(log_path)), f"{glob.escape(env_id)}_[0-9]*")):
-        prefix, _, run_id = path.rpartition("_")
-        if prefix.endswith(env_id) and run_id.isdigit():
-            best = max(best, int(run_id))
-    return best
-
-
-def new_run_dir(log_folder: str | Path, env_id: str, algo: str = ALGO) -> Path:
-    """Create ``<log_folder>/<algo>/<env>_<latest id + 1>/`` with its ``<env>/`` params folder; return the first."""
-    log_path = Path(log_folder) / algo
-    log_path.mkdir(parents=True, exist_ok=True)
-    run_dir = log_path / f"{env_id}_{latest_run_id(log_path, env_id) + 1}"
-    (run_dir / env_id).mkdir(parents=True)
-    return run_dir
 
 
 @contextlib.contextmanager
@@ -88,13 +72,35 @@ def write_history(model: Any, path: Path) -> None:
             writer.writerow(["" if getattr(row, c) is None else getattr(row, c) for c in HISTORY_COLUMNS])
 
 
+def feature_names(feature_map: Any, n_weights: int) -> list[str]:
+    """A name per entry of ``phi(s, a)``: ``tril_<j>`` state features then ``action=<a>`` (TRIL's layout), or
+    ``<basis>_<j>|action=<a>`` for the hand-made product features; ``phi_<i>`` for a layout not known here."""
+    from sb3_batchirl.features import (
+        GaussianKernelStateFeatures,
+        ProductStateActionFeatures,
+        RandomFourierStateFeatures,
+        StateActionFeatures,
+    )
+
+    n_actions, state_dim = int(getattr(feature_map, "n_actions", 0)), int(getattr(feature_map, "state_dim", 0))
+    if isinstance(feature_map, ProductStateActionFeatures) and n_weights == n_actions * state_dim:
+        basis = feature_map.state_features
+        kind = {GaussianKernelStateFeatures: "gaussian", RandomFourierStateFeatures: "fourier"}.get(type(basis), "phi")
+        return [f"{kind}_{j}|action={a}" for a in range(n_actions) for j in range(state_dim)]
+    if isinstance(feature_map, StateActionFeatures) and n_weights == n_actions + state_dim:
+        return [f"tril_{j}" for j in range(state_dim)] + [f"action={a}" for a in range(n_actions)]
+    return [f"phi_{i}" for i in range(n_weights)]
+
+
 def write_weights(model: Any, path: Path) -> None:
-    """``reward_weights.csv``: the chosen iterate's ``w``, one feature per row."""
+    """``reward_weights.csv``: the chosen iterate's ``w``, one named feature per row."""
+    weights = np.asarray(model.weights, dtype=np.float64)
+    names = feature_names(getattr(model, "_feature_map", None), len(weights))
     with path.open("w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(("feature", "weight"))
-        for index, weight in enumerate(np.asarray(model.weights, dtype=np.float64)):
-            writer.writerow((index, repr(float(weight))))
+        for name, weight in zip(names, weights):
+            writer.writerow((name, repr(float(weight))))
 
 
 def write_params(params_dir: Path, hp: dict[str, Any], args: argparse.Namespace) -> None:
@@ -138,8 +144,8 @@ def evaluate_on_env(model: Any, env_id: str, n_episodes: int, seed: int, env_kwa
     print(f"{env_id}: mean return {mean:.2f} +/- {std:.2f} over {n_episodes} episodes")
 
 
-def run(args: argparse.Namespace) -> Path:
-    """Train one BatchIRL model as ``args`` say and write the run folder; returns it."""
+def _build(args: argparse.Namespace) -> tuple[Any, int | None, dict[str, Any], dict[str, Any]]:
+    """The model the arguments describe, its IRL iteration budget, merged config and eval env kwargs."""
     from sb3_batchirl.irl.batch_irl import BatchIRL
 
     overrides = parse_params(args.params)
@@ -162,26 +168,46 @@ def run(args: argparse.Namespace) -> Path:
         )
     except (ValueError, FileNotFoundError) as err:
         raise SystemExit(f"cannot build BatchIRL: {err}") from None
+    return model, n_timesteps, hp, env_kwargs
+
+
+def _learn(model: Any, args: argparse.Namespace, n_timesteps: int | None, checkpoint: Path, resume: bool) -> None:
+    """``model.learn`` with the checkpoint in the run folder, under progress bars unless turned off."""
+    from sb3_batchirl.common.progress import show_progress
+
+    # A run killed before its first checkpoint (during TRIL) has nothing to resume: it starts again.
+    resume_from = str(checkpoint) if resume and checkpoint.is_file() else None
+    kwargs = {"total_timesteps": n_timesteps, "checkpoint_path": str(checkpoint), "resume_from": resume_from}
+    if not (args.progress and args.verbose >= 1):
+        model.learn(**kwargs)
+        return
+    total = n_timesteps if n_timesteps is not None else model.n_iterations
+    with show_progress(overall=("IRL iterations", total)) as display:
+
+        def advance(_locals: dict[str, Any], _globals: dict[str, Any]) -> bool:
+            display.advance()
+            return True
+
+        model.learn(**kwargs, callback=advance)  # SB3 calls it once per IRL iteration
+
+
+def run(args: argparse.Namespace) -> Path:
+    """Train one BatchIRL model as ``args`` say and write the run folder; returns it (once its model is written)."""
+    model, n_timesteps, hp, env_kwargs = _build(args)
     if args.resume:
         run_dir = Path(args.resume)
     else:
-        run_dir = new_run_dir(args.log_folder, args.env)
+        run_dir = new_run_dir(args.log_folder, args.env, ALGO)
         write_params(run_dir / args.env, hp, args)
     if args.verbose >= 1:
-        print(f"Log path: {run_dir}")
-    checkpoint = run_dir / CHECKPOINT
-    # A run killed before its first checkpoint (during TRIL) has nothing to resume: it starts again.
-    resume_from = checkpoint if args.resume and checkpoint.is_file() else None
-    model.learn(
-        total_timesteps=n_timesteps,
-        progress_bar=args.progress,
-        checkpoint_path=str(checkpoint),
-        resume_from=None if resume_from is None else str(resume_from),
-    )
+        note = f" (written in {run_dir.name} until the model is saved)" if run_dir != final_dir(run_dir) else ""
+        print(f"Log path: {final_dir(run_dir)}{note}")
+    _learn(model, args, n_timesteps, run_dir / CHECKPOINT, bool(args.resume))
     with activation_names(model):
         model.save(run_dir / f"{args.env}.zip")
     write_history(model, run_dir / "history.csv")
     write_weights(model, run_dir / "reward_weights.csv")
+    run_dir = finish_run(run_dir, args.env)  # only now does the run count as the latest one
     if args.verbose >= 1:
         print(f"Saved {run_dir / (args.env + '.zip')} (chosen iteration {model.best_iteration})")
     if args.eval_episodes > 0:
@@ -190,7 +216,13 @@ def run(args: argparse.Namespace) -> Path:
 
 
 def resumed_args(run_dir: Path) -> argparse.Namespace:
-    """The arguments a killed run was started with (its ``args.yml``), to rebuild the same model and resume it."""
+    """The arguments a killed run was started with (its ``args.yml``), to rebuild the same model and resume it.
+
+    ``run_dir`` may name the run as it will be called (``<env>_<id>``) or as it is while unfinished
+    (``<env>_<id>.incomplete``).
+    """
+    if not run_dir.is_dir() and run_dir.with_name(run_dir.name + INCOMPLETE).is_dir():
+        run_dir = run_dir.with_name(run_dir.name + INCOMPLETE)
     found = sorted(run_dir.glob("*/args.yml"))
     if not run_dir.is_dir() or len(found) != 1:
         raise SystemExit(f"--resume {run_dir}: not a run folder written by `train` (no single <env>/args.yml)")
@@ -204,11 +236,11 @@ def resumed_args(run_dir: Path) -> argparse.Namespace:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``train`` flags, named as the zoo's ``train.py`` names them where they apply."""
-    parser = argparse.ArgumentParser(prog="python -m sb3_batchirl train", description=DESCRIPTION)
+    parser = make_parser("train", DESCRIPTION)
     parser.add_argument("--env", default="CartPole-v1", help="env id: a top-level key of the config")
-    parser.add_argument("--conf-file", default=str(DEFAULT_CONFIG), help="zoo-style YAML (zoo_configs/batchirl.yml)")
+    parser.add_argument("--conf-file", default=str(DEFAULT_CONFIG), help="zoo-style YAML (default: the shipped one)")
     parser.add_argument("--demos", default="bundled", help="'bundled' or a demonstrations .npz (see `collect`)")
-    parser.add_argument("--n-trajectories", type=int, default=None, help="trajectories to keep (overrides config)")
+    parser.add_argument("--n-trajectories", type=int, default=None, help="trajectories to keep (None: the config's)")
     parser.add_argument("--seed", type=int, default=0, help="seed (-1: draw one, as the zoo)")
     parser.add_argument("-f", "--log-folder", default="logs", help="log folder")
     parser.add_argument("--eval-episodes", type=int, default=0, help="evaluate on the simulator after training")
@@ -225,7 +257,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--env-kwargs", nargs="+", default=None, metavar="KEY:VALUE", help="for the eval env")
     parser.add_argument("--verbose", type=int, default=1, help="0 quiet, 1 one line per IRL iteration")
     parser.add_argument("--device", default="auto", help="torch device (cpu, cuda, auto)")
-    parser.add_argument("-P", "--progress", action="store_true", help="progress bar over IRL iterations (rich)")
+    parser.add_argument("-P", "--progress", action=argparse.BooleanOptionalAction, default=True, help=PROGRESS_HELP)
     parser.add_argument("--num-threads", type=int, default=1, help=NUM_THREADS_HELP)
     parser.add_argument("--resume", default=None, metavar="RUN_DIR", help=RESUME_HELP)
     return parser

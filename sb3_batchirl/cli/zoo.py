@@ -19,16 +19,32 @@ import yaml
 from sb3_batchirl.common.kwargs_check import ConfigError
 
 
+def _installed_config_dir() -> Path | None:
+    """``share/sb3_batchirl/zoo_configs`` as the installed distribution records it (any prefix: venv, ``--user``,
+    ``--prefix``), or None when the package is not installed as a distribution."""
+    from importlib import metadata
+
+    try:
+        files = metadata.distribution("sb3_batchirl").files or []
+    except metadata.PackageNotFoundError:
+        return None
+    for file in files:
+        if file.name == "batchirl.yml" and file.parent.name == "zoo_configs":
+            return Path(str(file.locate())).resolve().parent
+    return None
+
+
 def _config_dir() -> Path:
-    """``zoo_configs/`` next to the package in a checkout (editable install), else the copy a wheel installs
-    under ``<prefix>/share/sb3_batchirl/zoo_configs``."""
+    """``zoo_configs/`` next to the package in a checkout (or an editable install), else the copy that
+    ``pip install`` puts under ``<prefix>/share/sb3_batchirl/zoo_configs``."""
     checkout = Path(__file__).resolve().parents[2] / "zoo_configs"
     if checkout.is_dir():
         return checkout
-    return Path(sys.prefix) / "share" / "sb3_batchirl" / "zoo_configs"
+    candidates = [_installed_config_dir(), Path(sys.prefix) / "share" / "sb3_batchirl" / "zoo_configs"]
+    return next((path for path in candidates if path is not None and path.is_dir()), checkout)
 
 
-#: Directory of the shipped zoo-style configs.
+#: Directory of the shipped zoo-style configs (``python -m sb3_batchirl train --help`` prints it).
 CONFIG_DIR = _config_dir()
 
 

@@ -16,6 +16,8 @@ import gymnasium as gym
 import torch as th
 from stable_baselines3 import DQN
 
+from sb3_batchirl.common.save_util import ModelFileError
+
 #: Where the bundled experts and demonstrations live inside the package.
 ASSETS_DIR = Path(__file__).resolve().parent / "assets"
 
@@ -39,6 +41,7 @@ def load_expert(env_id: str, path_stem: str | Path | None = None, device: str = 
     """Rebuild an expert DQN from its JSON header and weights (bundled ones by default).
 
     :raises FileNotFoundError: when no expert is stored for ``env_id``
+    :raises ModelFileError: for a header that is not JSON or weights that are not this expert's state dict
     """
     stem = Path(path_stem) if path_stem is not None else ASSETS_DIR / f"{env_id}_expert"
     header, weights = stem.with_suffix(".json"), stem.with_suffix(".pth")
@@ -47,12 +50,23 @@ def load_expert(env_id: str, path_stem: str | Path | None = None, device: str = 
             f"no expert stored at {str(stem)!r} (.json + .pth); train one with "
             f"`python -m sb3_batchirl.cli.experts train --env {env_id}`"
         )
-    meta = json.loads(header.read_text())
-    if meta.get("env_id") != env_id:
-        raise ValueError(f"expert at {str(stem)!r} is for {meta.get('env_id')!r}, not {env_id!r}")
-    model = DQN("MlpPolicy", gym.make(env_id), policy_kwargs=meta["policy_kwargs"], buffer_size=1, device=device)
-    state = th.load(weights, map_location=device, weights_only=True)
-    model.policy.load_state_dict(state)
+    try:
+        meta = json.loads(header.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ModelFileError(f"{str(header)!r} is not an expert header (JSON): {err}") from None
+    if not isinstance(meta, dict) or meta.get("env_id") != env_id:
+        found = meta.get("env_id") if isinstance(meta, dict) else None
+        raise ValueError(f"expert at {str(stem)!r} is for {found!r}, not {env_id!r}")
+    model = DQN("MlpPolicy", gym.make(env_id), policy_kwargs=meta.get("policy_kwargs"), buffer_size=1, device=device)
+    try:  # weights_only: a crafted .pth cannot run code; whatever else it holds is refused as a bad file
+        state = th.load(weights, map_location=device, weights_only=True)
+        model.policy.load_state_dict(state)
+    except Exception as err:  # UnpicklingError, RuntimeError (zip or shapes), KeyError, ...: all a bad weights file
+        reason = " ".join(str(err).split())[:300]
+        raise ModelFileError(
+            f"{str(weights)!r} is not the policy weights of the expert its .json describes "
+            f"({type(err).__name__}: {reason})"
+        ) from None
     model.policy.set_training_mode(False)
     return model
 

@@ -7,6 +7,10 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
+#: Largest magnitude accepted in float observations: the solver standardises them in float32, so their squares
+#: (summed over the data) must stay below float32's 3.4e38, which 1e15 leaves ample room for; 1e30 overflows.
+MAX_ABS_OBSERVATION = 1e15
+
 
 def check_spaces(observation_space: Any, action_space: Any) -> None:
     """Demonstrations need a ``Discrete`` action space and a ``Box`` or ``Discrete`` observation space."""
@@ -81,6 +85,13 @@ def check_observations(obs: Any, observation_space: spaces.Space, name: str = "o
             f"{name}[{row}] = {cast[row].tolist()} is outside the observation space bounds "
             f"[{observation_space.low.tolist()}, {observation_space.high.tolist()}]; widen the space or fix the data"
         )
+    if np.issubdtype(cast.dtype, np.floating) and cast.size and max(cast.max(), -cast.min()) > MAX_ABS_OBSERVATION:
+        row = int(np.flatnonzero((np.abs(cast) > MAX_ABS_OBSERVATION).reshape(len(cast), -1).any(axis=1))[0])
+        raise ValueError(
+            f"{name}[{row}] = {cast[row].tolist()} has values beyond {MAX_ABS_OBSERVATION:g} in magnitude: the "
+            "solver's Q-network standardises observations in float32, where the squares of such values overflow; "
+            "rescale those columns (standardise them, or change their units)"
+        )
     return cast
 
 
@@ -109,3 +120,17 @@ def check_flags(values: Any, name: str, length: int) -> np.ndarray:
     if not np.issubdtype(arr.dtype, np.number) or not np.all((arr == 0) | (arr == 1)):
         raise ValueError(f"{name} must be booleans or 0/1 values")
     return arr.astype(bool)
+
+
+def check_splittable(n_trajectories: int, n_transitions: int, who: str = "BatchIRL") -> None:
+    """Refuse data too small to split into training and validation parts, before anything is trained.
+
+    Several trajectories split by trajectory, a single one by time, which needs at least two steps.
+
+    :raises ValueError: naming the data's size and the fix
+    """
+    if n_trajectories < 1 or (n_trajectories == 1 and n_transitions < 2):
+        raise ValueError(
+            f"{who} holds out validation data, so it needs 2 trajectories or a trajectory of at least 2 steps; "
+            f"got {n_trajectories} trajectory of {n_transitions} step(s): pass more demonstrations"
+        )

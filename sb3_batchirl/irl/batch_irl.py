@@ -24,8 +24,10 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.common.utils import configure_logger
 
 from sb3_batchirl.base_class import OfflineLearnMixin, check_discrete_actions, decode_policy_kwargs
+from sb3_batchirl.common import progress
 from sb3_batchirl.common.policies import action_probabilities
 from sb3_batchirl.data.buffer import DemonstrationBuffer
+from sb3_batchirl.data.validation import check_splittable
 from sb3_batchirl.features import StateActionFeatures
 from sb3_batchirl.irl import checkpoint as ckpt
 from sb3_batchirl.irl.estimators import ESTIMATORS, FEATURES, make_estimator, make_feature_map, resolve_demonstrations
@@ -90,7 +92,8 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
     :param solver_kwargs: keyword arguments of :class:`~sb3_batchirl.offline_dqn.OfflineDDQN`
     :param policy_kwargs: the solver policy's keyword arguments (``net_arch``, ``activation_fn``)
     :param tensorboard_log: tensorboard folder (None: none)
-    :param verbose: 0 quiet, 1 one line per IRL iteration
+    :param verbose: 0 quiet; 1 (default) a line when learning starts and one per IRL iteration (for bars with an
+        ETA inside each stage: ``with sb3_batchirl.common.progress.show_progress(): model.learn()``)
     :param seed: seeds the split, every network and every minibatch stream
     :param device: torch device or ``"auto"``
     :param checkpoint_path: replace this file atomically after TRIL and after every IRL iteration, so that
@@ -123,7 +126,7 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         solver_kwargs: dict[str, Any] | None = None,
         policy_kwargs: dict[str, Any] | None = None,
         tensorboard_log: str | None = None,
-        verbose: int = 0,
+        verbose: int = 1,
         seed: int | None = None,
         device: th.device | str = "auto",
         checkpoint_path: str | os.PathLike[str] | None = None,
@@ -153,6 +156,8 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         self.estimator_kwargs = dict(estimator_kwargs or {})
         self.solver_kwargs = dict(solver_kwargs or {})
         self.buffer = resolve_demonstrations(buffer, self.env, n_trajectories, seed)
+        if self.buffer is not None:  # learn() splits off validation data: refuse data too small for it now
+            check_splittable(self.buffer.n_trajectories, self.buffer.n_transitions)
         self._adopt_data_spaces(buffer=self.buffer)
         self.n_envs = 1 if self.env is None else self.n_envs
         self.history: list[IRLIteration] = []
@@ -261,6 +266,9 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
             self.num_timesteps = self._num_timesteps_at_start = int(resume.header["num_timesteps"])
         self._custom_logger = custom_logger
         cb.on_training_start(locals(), globals())
+        if self.verbose >= 1 and resume is None:
+            n = self.buffer.n_transitions
+            print(f"BatchIRL: TRIL warm start on {n} transitions, then up to {budget} IRL iterations")
         try:
             self._run(total_timesteps, cb, log_interval, resume)
         finally:
@@ -275,9 +283,12 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         if resume is not None:
             resume.check_model(self)
             resume.restore_run(self)
+        began = time.perf_counter()  # iteration 0's seconds include TRIL's training
         if self.tril is None:  # Step 0: the TRIL warm start gives pi_0 and phi
             with ckpt.guard(0, "TRIL", self._writer):
-                self.tril = TRIL(train, val, seed=self.seed, device=self.device, **self.tril_kwargs).learn()
+                tril = TRIL(train, val, seed=self.seed, device=self.device, **self.tril_kwargs)
+                with progress.stage("TRIL warm start", tril.max_steps, lambda: tril.num_steps):
+                    self.tril = tril.learn()
             self._writer.write(self, "tril")
         if resume is not None and resume.stage == "tril":
             resume.restore_components(self)  # the global RNGs as they were right after TRIL
@@ -304,7 +315,7 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
             resume.restore_components(self)  # estimator, solver and RNGs as they were after the last iteration
         stopped = resume is not None and resume.finished
         if not self.history:
-            self._record(self._evaluate_policy(0, self.tril, time.perf_counter()))
+            self._record(self._evaluate_policy(0, self.tril, began))
             self._writer.write(self, "iteration")
         while not stopped and self.num_timesteps < total:
             row = self._iteration(len(self.history))
@@ -325,7 +336,11 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         reward = LearnedReward(self._feature_map, solution.w, self.observation_space, device=self.device)
         self._solver.reward_fn = reward  # Step 3: solve the MDP for R = w . phi, warm-started from pi_{i-1}
         with ckpt.guard(i, "OfflineDDQN", self._writer):
-            self._solver.learn(self.solver_steps, reset_num_timesteps=False, log_interval=0)
+            first = self._solver.num_timesteps
+            with progress.stage(
+                f"iteration {i}: solver (OfflineDDQN)", self.solver_steps, lambda: self._solver.num_timesteps - first
+            ):
+                self._solver.learn(self.solver_steps, reset_num_timesteps=False, log_interval=0)
         self.iterate_states.append({k: v.detach().clone() for k, v in self._solver.policy.state_dict().items()})
         row = self._evaluate_policy(i, self._solver, began)
         return IRLIteration(
@@ -358,7 +373,9 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
 
     def _evaluate_policy(self, i: int, policy: Any, began: float) -> IRLIteration:
         with ckpt.guard(i, _ESTIMATOR_NAMES.get(self.estimator, self.estimator), self._writer):
-            result = self._estimator.evaluate(policy, warm_start=True)
+            name, budget = f"iteration {i}: mu^pi ({self.estimator})", getattr(self._estimator, "max_steps", None)
+            with progress.stage(name, budget, optimizer=getattr(self._estimator, "optimizer", None)):
+                result = self._estimator.evaluate(policy, warm_start=True)
             mu = np.asarray(result.mu, dtype=np.float64)
             td_error = float(getattr(result, "val_td_error", 0.0))  # NaN once the DSFN loss has diverged
             if not (np.all(np.isfinite(mu)) and np.isfinite(td_error)):
