@@ -234,6 +234,24 @@ class ProductStateActionFeatures(StateActionFeatures):
         return out.reshape(state.shape[0], self.n_actions, -1)
 
 
+def check_handmade_env(env_id: str | None) -> None:
+    """The hand-made features are chosen by env id and read its observation space: the id must be one gymnasium knows.
+
+    :raises ValueError: for data without an env id, or an id gymnasium cannot make
+    """
+    import gymnasium as gym
+
+    if env_id is None:
+        raise ValueError("hand-made features need demonstrations that name their env id")
+    try:
+        gym.spec(env_id)
+    except gym.error.Error as err:
+        raise ValueError(
+            f"hand-made features for env id {env_id!r}: gymnasium does not know it ({err}); import the package that "
+            "registers it first, or use features='tril'"
+        ) from None
+
+
 def handmade_feature_map(
     env_id_or_space: str | spaces.Space,
     buffer: DemonstrationBuffer | None = None,
@@ -256,6 +274,7 @@ def handmade_feature_map(
     if isinstance(env_id_or_space, str):
         import gymnasium as gym
 
+        check_handmade_env(env_id_or_space)
         env = gym.make(env_id_or_space)
         space, env_actions = env.observation_space, getattr(env.action_space, "n", None)
         env.close()

@@ -27,7 +27,6 @@ from sb3_batchirl.cli.common import check_env_id, make_parser
 from sb3_batchirl.cli.runs import INCOMPLETE, latest_run_id
 from sb3_batchirl.cli.train import ALGO, NUM_THREADS_HELP, set_num_threads
 from sb3_batchirl.cli.zoo import parse_overrides
-from sb3_batchirl.common.kwargs_check import ConfigError
 
 COLLECT_DESCRIPTION = "Roll out the bundled expert or a saved model and save the demonstrations (.npz)."
 
@@ -232,10 +231,7 @@ def _main(func: Any, parser: argparse.ArgumentParser, argv: list[str] | None) ->
     parser.add_argument("--num-threads", type=int, default=1, help=NUM_THREADS_HELP)
     args = parser.parse_args(argv)
     set_num_threads(args.num_threads)
-    try:
-        func(args)
-    except ConfigError as err:
-        raise SystemExit(f"error: {err}") from None
+    func(args)  # user errors become one line in the dispatcher (sb3_batchirl.cli.common), tracebacks with --debug
 
 
 def main_collect(argv: list[str] | None = None) -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import os
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -30,6 +31,23 @@ def make_parser(prog: str, description: str) -> argparse.ArgumentParser:
     )
     parser.add_argument(DEBUG_FLAG, action="store_true", help="show the traceback of an error")
     return parser
+
+
+def learn_with_progress(model: Any, show: bool, **learn_kwargs: Any) -> None:
+    """``model.learn(**learn_kwargs)``, under bars for each stage and the IRL iterations when ``show``."""
+    if not show:
+        model.learn(**learn_kwargs)
+        return
+    from sb3_batchirl.common.progress import show_progress
+
+    total = learn_kwargs.get("total_timesteps") or model.n_iterations
+    with show_progress(overall=("IRL iterations", int(total))) as display:
+
+        def advance(_locals: dict[str, Any], _globals: dict[str, Any]) -> bool:
+            display.advance()
+            return True
+
+        model.learn(**learn_kwargs, callback=advance)  # SB3 calls it once per IRL iteration
 
 
 def check_env_id(env_id: str) -> None:
@@ -79,6 +97,10 @@ def run_command(command: str, entry: Callable[[list[str]], None], argv: list[str
         return
     try:
         entry(argv)
+    except SystemExit as err:  # a command's own message: the same one-line form (argparse's int codes pass)
+        if isinstance(err.code, str) and not err.code.startswith("sb3_batchirl "):
+            raise SystemExit(f"sb3_batchirl {command}: {err.code}") from None
+        raise
     except KeyboardInterrupt:
         raise SystemExit(f"sb3_batchirl {command}: interrupted") from None
     except user_errors() as err:

@@ -25,6 +25,7 @@ from stable_baselines3.common.callbacks import EvalCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 
+from sb3_batchirl.cli.common import HelpFormatter
 from sb3_batchirl.cli.zoo import CONFIG_DIR, env_hyperparams, read_yaml
 from sb3_batchirl.data.experts import ASSETS_DIR, EXPERT_THRESHOLDS, expert_meta, load_expert, save_expert
 
@@ -82,7 +83,7 @@ def evaluate_expert(model: Any, env_id: str, n_episodes: int = 50, seed: int = 0
 
 
 def _cmd_train(args: argparse.Namespace) -> None:
-    threshold = EXPERT_THRESHOLDS.get(args.env, -np.inf)
+    threshold = EXPERT_THRESHOLDS.get(args.env, -np.inf) if args.threshold is None else args.threshold
     out = Path(args.out)
     for seed in args.seeds:
         start = time.time()
@@ -121,20 +122,27 @@ def _cmd_evaluate(args: argparse.Namespace) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point of ``python -m sb3_batchirl.cli.experts``."""
-    parser = argparse.ArgumentParser(prog="python -m sb3_batchirl.cli.experts", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m sb3_batchirl experts", description=__doc__.split("\n")[0], formatter_class=HelpFormatter
+    )
     sub = parser.add_subparsers(dest="command", required=True)
-    train = sub.add_parser("train", help="train experts, trying seeds until one reaches the threshold")
-    train.add_argument("--env", required=True, choices=sorted(EXPERT_THRESHOLDS))
-    train.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
-    train.add_argument("--conf-file", default=None)
-    train.add_argument("--eval-episodes", type=int, default=50)
+    train = sub.add_parser(
+        "train", help="train experts, trying seeds until one reaches the threshold", formatter_class=HelpFormatter
+    )
+    train.add_argument("--env", required=True, choices=sorted(EXPERT_THRESHOLDS), help="env id")
+    train.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4], help="seeds to try in turn")
+    train.add_argument("--conf-file", default=None, help="zoo-style DQN YAML (None: the shipped dqn_experts.yml)")
+    train.add_argument("--eval-episodes", type=int, default=50, help="greedy episodes that score a trained seed")
     train.add_argument("--eval-freq", type=int, default=None, help="keep the best of periodic evaluations")
-    train.add_argument("--out", default=str(ASSETS_DIR))
+    train.add_argument("--threshold", type=float, default=None, help="return to accept (None: the env's bar)")
+    train.add_argument("--out", default=str(ASSETS_DIR), help="folder of <env>_expert.json/.pth")
     train.set_defaults(func=_cmd_train)
-    ev = sub.add_parser("evaluate", help="print the bundled experts' measured greedy returns")
-    ev.add_argument("--envs", nargs="+", default=sorted(EXPERT_THRESHOLDS))
-    ev.add_argument("--eval-episodes", type=int, default=50)
-    ev.add_argument("--seed", type=int, default=0)
+    ev = sub.add_parser(
+        "evaluate", help="print the bundled experts' measured greedy returns", formatter_class=HelpFormatter
+    )
+    ev.add_argument("--envs", nargs="+", default=sorted(EXPERT_THRESHOLDS), help="env ids")
+    ev.add_argument("--eval-episodes", type=int, default=50, help="greedy episodes per expert")
+    ev.add_argument("--seed", type=int, default=0, help="seed of the first reset")
     ev.set_defaults(func=_cmd_evaluate)
     args = parser.parse_args(argv)
     args.func(args)

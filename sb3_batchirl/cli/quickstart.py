@@ -1,6 +1,7 @@
 """The main job: BatchIRL on the bundled CartPole-v1 demonstrations, scored on the simulator.
 
     python -m sb3_batchirl quickstart [--env CartPole-v1] [--n-trajectories 10] [--seed 0] [--out runs/quickstart]
+    python -m sb3_batchirl quickstart -params solver_steps:500 tril_kwargs.max_steps:5000   # smaller budgets
 
 Prints expert, random, TRIL and BatchIRL returns with the iterations and time, saves the model
 (``batchirl.zip``) and a plot of the IRL iterations (``iterations.png``, needs matplotlib).
@@ -16,7 +17,10 @@ from typing import Any
 import gymnasium as gym
 import torch as th
 from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
 
+from sb3_batchirl.cli.common import learn_with_progress, make_parser
+from sb3_batchirl.cli.configs import batchirl_kwargs, parse_params, validate_config
 from sb3_batchirl.data.bundled import BUNDLED_ENVS, load_demonstrations
 from sb3_batchirl.irl.batch_irl import BatchIRL
 
@@ -49,12 +53,23 @@ def plot_iterations(model: BatchIRL, path: Path) -> bool:
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point of ``python -m sb3_batchirl quickstart``."""
-    parser = argparse.ArgumentParser(prog="python -m sb3_batchirl quickstart", description=__doc__.split("\n")[0])
-    parser.add_argument("--env", default="CartPole-v1", choices=BUNDLED_ENVS)
-    parser.add_argument("--n-trajectories", type=int, default=10)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--eval-episodes", type=int, default=20)
-    parser.add_argument("--out", default="runs/quickstart")
+    parser = make_parser("quickstart", __doc__.split("\n")[0])
+    parser.add_argument("--env", default="CartPole-v1", choices=BUNDLED_ENVS, help="bundled demonstrations of")
+    parser.add_argument("--n-trajectories", type=int, default=10, help="expert trajectories to learn from")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the subsample and of BatchIRL")
+    parser.add_argument("--eval-episodes", type=int, default=20, help="simulator episodes per score")
+    parser.add_argument("--out", default="runs/quickstart", help="folder of the model and the plot")
+    parser.add_argument(
+        "-params",
+        "--hyperparams",
+        dest="params",
+        nargs="+",
+        action="extend",
+        default=None,
+        metavar="KEY:VALUE",
+        help="BatchIRL keyword overrides, as in `train` (tril_kwargs.max_steps:5000)",
+    )
+    parser.add_argument("-P", "--progress", action=argparse.BooleanOptionalAction, default=True, help="stage bars")
     args = parser.parse_args(argv)
     th.set_num_threads(1)  # small networks: one thread is fastest, and far faster on a busy machine
     out = Path(args.out)
@@ -62,11 +77,13 @@ def main(argv: list[str] | None = None) -> None:
     full = load_demonstrations(args.env)
     buffer = full.subsample(args.n_trajectories, seed=args.seed)
     print(f"{args.env}: {buffer.n_trajectories} expert trajectories, {buffer.n_transitions} transitions")
+    n_timesteps, policy, kwargs = batchirl_kwargs(validate_config(parse_params(args.params), where="-params"))
     began = time.perf_counter()
-    model = BatchIRL("MlpPolicy", buffer, seed=args.seed, device="cpu", verbose=1).learn()
+    model = BatchIRL(policy, buffer, seed=args.seed, device="cpu", verbose=1, **kwargs)
+    learn_with_progress(model, args.progress, total_timesteps=n_timesteps)
     seconds = time.perf_counter() - began
     model.save(out / "batchirl.zip")
-    env = gym.make(args.env)
+    env = Monitor(gym.make(args.env))  # evaluate_policy counts returns through the Monitor (and warns without it)
     env.reset(seed=10_000 + args.seed)
     irl, irl_std = evaluate_policy(model, env, n_eval_episodes=args.eval_episodes)
     assert model.tril is not None  # learn() trained it

@@ -24,11 +24,10 @@ from typing import Any
 import numpy as np
 import yaml
 
-from sb3_batchirl.cli.common import make_parser
+from sb3_batchirl.cli.common import learn_with_progress, make_parser
 from sb3_batchirl.cli.configs import DEFAULT_CONFIG, batchirl_kwargs, load_config, parse_params
 from sb3_batchirl.cli.runs import INCOMPLETE, final_dir, finish_run, new_run_dir
 from sb3_batchirl.common.activations import ACTIVATIONS
-from sb3_batchirl.common.kwargs_check import ConfigError
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 
 ALGO = "batchirl"
@@ -162,33 +161,21 @@ def _build(args: argparse.Namespace) -> tuple[Any, int | None, dict[str, Any], d
     if args.seed < 0:  # as the zoo: -1 draws a seed, recorded in args.yml
         args.seed = int(np.random.randint(2**31 - 1))
     demos = resolve_demos(args.demos, args.env)
-    try:  # bad values the signature check cannot see (too many trajectories, ...) end here, before any file
-        model = BatchIRL(
-            policy, demos, seed=args.seed, device=args.device, verbose=args.verbose, tensorboard_log=tb, **kwargs
-        )
-    except (ValueError, FileNotFoundError) as err:
-        raise SystemExit(f"cannot build BatchIRL: {err}") from None
+    # Bad values the signature check cannot see (too many trajectories, ...) raise here, before any file is written.
+    model = BatchIRL(
+        policy, demos, seed=args.seed, device=args.device, verbose=args.verbose, tensorboard_log=tb, **kwargs
+    )
     return model, n_timesteps, hp, env_kwargs
 
 
 def _learn(model: Any, args: argparse.Namespace, n_timesteps: int | None, checkpoint: Path, resume: bool) -> None:
     """``model.learn`` with the checkpoint in the run folder, under progress bars unless turned off."""
-    from sb3_batchirl.common.progress import show_progress
-
     # A run killed before its first checkpoint (during TRIL) has nothing to resume: it starts again.
     resume_from = str(checkpoint) if resume and checkpoint.is_file() else None
-    kwargs = {"total_timesteps": n_timesteps, "checkpoint_path": str(checkpoint), "resume_from": resume_from}
-    if not (args.progress and args.verbose >= 1):
-        model.learn(**kwargs)
-        return
-    total = n_timesteps if n_timesteps is not None else model.n_iterations
-    with show_progress(overall=("IRL iterations", total)) as display:
-
-        def advance(_locals: dict[str, Any], _globals: dict[str, Any]) -> bool:
-            display.advance()
-            return True
-
-        model.learn(**kwargs, callback=advance)  # SB3 calls it once per IRL iteration
+    show = bool(args.progress) and args.verbose >= 1
+    learn_with_progress(
+        model, show, total_timesteps=n_timesteps, checkpoint_path=str(checkpoint), resume_from=resume_from
+    )
 
 
 def run(args: argparse.Namespace) -> Path:
@@ -238,7 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The ``train`` flags, named as the zoo's ``train.py`` names them where they apply."""
     parser = make_parser("train", DESCRIPTION)
     parser.add_argument("--env", default="CartPole-v1", help="env id: a top-level key of the config")
-    parser.add_argument("--conf-file", default=str(DEFAULT_CONFIG), help="zoo-style YAML (default: the shipped one)")
+    parser.add_argument("--conf-file", default=str(DEFAULT_CONFIG), help="zoo-style YAML (the shipped one, wherever installed)")
     parser.add_argument("--demos", default="bundled", help="'bundled' or a demonstrations .npz (see `collect`)")
     parser.add_argument("--n-trajectories", type=int, default=None, help="trajectories to keep (None: the config's)")
     parser.add_argument("--seed", type=int, default=0, help="seed (-1: draw one, as the zoo)")
@@ -250,6 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--hyperparams",
         dest="params",
         nargs="+",
+        action="extend",  # repeated -params add up; a later value of a key wins
         default=None,
         metavar="KEY:VALUE",
         help="override hyperparameters (nested: tril_kwargs.max_steps:1000)",
@@ -269,10 +257,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.resume:
         args = resumed_args(Path(args.resume))
     set_num_threads(args.num_threads)
-    try:
-        run(args)
-    except ConfigError as err:
-        raise SystemExit(f"config error: {err}") from None
+    run(args)  # user errors (ConfigError, ...) become one line in the dispatcher, tracebacks with --debug
 
 
 if __name__ == "__main__":

@@ -11,6 +11,9 @@ Runs written by ``python -m sb3_batchirl train`` follow the zoo's log layout, so
 zoo's own ``enjoy`` can replay them::
 
     python -m sb3_batchirl.cli.zoo_integration enjoy --algo batchirl --env MountainCar-v0 -f logs --no-render
+    python -m sb3_batchirl.cli.zoo_integration train --algo batchirl --env MountainCar-v0 -n 1 --eval-freq -1
+
+The zoo's ``train`` reads the shipped ``batchirl.yml`` unless ``--conf-file`` names another.
 """
 
 from __future__ import annotations
@@ -55,6 +58,18 @@ def register() -> bool:
     return True
 
 
+def with_default_config(command: str, flags: list[str]) -> list[str]:
+    """The zoo's ``train`` flags, with ``--conf-file`` set to the shipped ``batchirl.yml`` when ``--algo batchirl``
+    comes without one (the zoo would look for ``hyperparams/batchirl.yml`` inside rl_zoo3, where there is none)."""
+    from sb3_batchirl.cli.configs import DEFAULT_CONFIG
+
+    algo = next((flags[i + 1] for i, flag in enumerate(flags[:-1]) if flag == "--algo"), None)
+    has_config = any(flag in ("-conf", "--conf-file") or flag.startswith("--conf-file=") for flag in flags)
+    if command == "train" and algo == "batchirl" and not has_config:
+        return [*flags, "--conf-file", str(DEFAULT_CONFIG)]
+    return flags
+
+
 def main(argv: list[str] | None = None) -> None:
     """``python -m sb3_batchirl.cli.zoo_integration <train|enjoy> [zoo flags]``: a zoo script with our algorithms.
 
@@ -67,7 +82,7 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit("rl_zoo3 is not installed: pip install rl_zoo3 (see the README's Command line section)")
     module_name, function = ZOO_SCRIPTS[args[0]]
     script = getattr(importlib.import_module(module_name), function)
-    sys.argv = [f"rl_zoo3 {args[0]}", *args[1:]]  # the zoo's scripts parse sys.argv themselves
+    sys.argv = [f"rl_zoo3 {args[0]}", *with_default_config(args[0], args[1:])]  # the zoo's scripts parse sys.argv
     script()
 
 

@@ -22,15 +22,18 @@ def _stats(envs: list[str]) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point."""
-    parser = argparse.ArgumentParser(prog="python -m sb3_batchirl.data", description=__doc__)
+    formatter = argparse.ArgumentDefaultsHelpFormatter  # --help shows every default
+    parser = argparse.ArgumentParser(prog="python -m sb3_batchirl data", description=__doc__, formatter_class=formatter)
     sub = parser.add_subparsers(dest="command", required=True)
-    gen = sub.add_parser("generate", help="roll out the bundled expert and write demonstrations")
-    gen.add_argument("--env", required=True, choices=BUNDLED_ENVS)
-    gen.add_argument("--n-trajectories", type=int, default=100)
-    gen.add_argument("--seed", type=int, default=0)
-    gen.add_argument("--out", default=None, help="output .npz (default: the bundled file)")
-    stats = sub.add_parser("stats", help="print the bundled demonstrations' statistics")
-    stats.add_argument("--envs", nargs="+", default=list(BUNDLED_ENVS))
+    gen = sub.add_parser(
+        "generate", help="roll out the bundled expert and write demonstrations", formatter_class=formatter
+    )
+    gen.add_argument("--env", required=True, choices=BUNDLED_ENVS, help="env id")
+    gen.add_argument("--n-trajectories", type=int, default=100, help="episodes to record")
+    gen.add_argument("--seed", type=int, default=0, help="seed of the first reset")
+    gen.add_argument("--out", default=None, help="output .npz (None: the bundled file inside the package)")
+    stats = sub.add_parser("stats", help="print the bundled demonstrations' statistics", formatter_class=formatter)
+    stats.add_argument("--envs", nargs="+", default=list(BUNDLED_ENVS), help="env ids")
     args = parser.parse_args(argv)
     if args.command == "generate":
         buf = generate_demonstrations(args.env, args.n_trajectories, args.seed)

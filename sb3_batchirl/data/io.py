@@ -96,9 +96,14 @@ def load_buffer(path: str | Path, device: th.device | str = "auto") -> Demonstra
     if missing:
         raise DemonstrationFileError(f"{str(path)!r} lacks the arrays {missing}; it is truncated or not ours")
     try:
-        return _rebuild(data, header, device)
+        arrays = _rows(data)
+        spaces = (space_from_dict(header["observation_space"]), space_from_dict(header["action_space"]))
     except (ValueError, KeyError, TypeError, IndexError, OverflowError) as exc:
         raise DemonstrationFileError(f"{str(path)!r} holds inconsistent data (corrupted?): {exc}") from exc
+    try:  # the arrays fit together: what the buffer refuses now is the data itself (float actions, NaN, ...)
+        return _build(spaces, arrays, data, header, device)
+    except (ValueError, KeyError, TypeError) as exc:
+        raise DemonstrationFileError(f"{str(path)!r} holds invalid demonstrations: {exc}") from exc
 
 
 def _read_header(data: dict[str, np.ndarray], path: Path) -> dict[str, Any]:
@@ -119,7 +124,8 @@ def _read_header(data: dict[str, np.ndarray], path: Path) -> dict[str, Any]:
     return header
 
 
-def _rebuild(data: dict[str, np.ndarray], header: dict[str, Any], device: th.device | str) -> DemonstrationBuffer:
+def _rows(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The flat transition arrays from the stored state sequences (the structure must add up)."""
     lengths = data["lengths"].astype(np.int64)
     if lengths.ndim != 1 or np.any(lengths < 1) or len(data["states"]) != lengths.sum() + len(lengths):
         raise ValueError("trajectory lengths do not match the stored states")
@@ -128,19 +134,36 @@ def _rebuild(data: dict[str, np.ndarray], header: dict[str, Any], device: th.dev
     state_rows = np.concatenate([np.arange(a, b - 1) for a, b in zip(starts, ends)])
     states = data["states"]
     n = int(lengths.sum())
+    terminated = data["terminated"]
+    if terminated.shape != lengths.shape:
+        raise ValueError(f"{len(lengths)} trajectories but {terminated.size} end flags")
     term = np.zeros(n, dtype=bool)
     trunc = np.zeros(n, dtype=bool)
     last = np.cumsum(lengths) - 1
-    term[last] = data["terminated"].astype(bool)
-    trunc[last] = ~data["terminated"].astype(bool)
+    term[last] = terminated.astype(bool)
+    trunc[last] = ~terminated.astype(bool)
+    return {
+        "observations": states[state_rows],
+        "next_observations": states[state_rows + 1],
+        "terminations": term,
+        "truncations": trunc,
+    }
+
+
+def _build(
+    spaces: tuple[Any, Any],
+    arrays: dict[str, np.ndarray],
+    data: dict[str, np.ndarray],
+    header: dict[str, Any],
+    device: th.device | str,
+) -> DemonstrationBuffer:
     return DemonstrationBuffer(
-        space_from_dict(header["observation_space"]),
-        space_from_dict(header["action_space"]),
-        observations=states[state_rows],
+        *spaces,
+        observations=arrays["observations"],
         actions=data["actions"],
-        next_observations=states[state_rows + 1],
-        terminations=term,
-        truncations=trunc,
+        next_observations=arrays["next_observations"],
+        terminations=arrays["terminations"],
+        truncations=arrays["truncations"],
         rewards=data["rewards"] if header.get("has_rewards") else None,
         trajectory_ids=data["trajectory_ids"],
         env_id=header.get("env_id"),

@@ -40,7 +40,9 @@ LEAKY_FEATURES: tuple[str, ...] = ("max_dose_vaso", "input_4hourly")
 DEATH, SURVIVAL, ABSORBING = 713, 714, 715
 N_PATIENT_STATES, N_BINS = 713, 5
 _GENERATOR = "sb3_batchirl.envs.sepsis"
-_INSTALL_HINT = 'pip install "sb3_batchirl[sepsis]"  (or, without its legacy deps: pip install --no-deps icu-sepsis)'
+_INSTALL_HINT = (
+    'pip install --no-deps "icu-sepsis==2.0.1"  (only its asset file is read; its own deps are the legacy gym)'
+)
 
 
 @dataclass(frozen=True, eq=False)  # compared by identity: its arrays have no single truth value

@@ -28,7 +28,7 @@ from sb3_batchirl.common import progress
 from sb3_batchirl.common.policies import action_probabilities
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.data.validation import check_splittable
-from sb3_batchirl.features import StateActionFeatures
+from sb3_batchirl.features import StateActionFeatures, check_handmade_env
 from sb3_batchirl.irl import checkpoint as ckpt
 from sb3_batchirl.irl.estimators import ESTIMATORS, FEATURES, make_estimator, make_feature_map, resolve_demonstrations
 from sb3_batchirl.irl.feature_expectations import expert_feature_expectations
@@ -158,6 +158,8 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         self.buffer = resolve_demonstrations(buffer, self.env, n_trajectories, seed)
         if self.buffer is not None:  # learn() splits off validation data: refuse data too small for it now
             check_splittable(self.buffer.n_trajectories, self.buffer.n_transitions)
+            if features == "handmade":  # the features read the env id's observation space: check it before TRIL
+                check_handmade_env(self.buffer.env_id)
         self._adopt_data_spaces(buffer=self.buffer)
         self.n_envs = 1 if self.env is None else self.n_envs
         self.history: list[IRLIteration] = []
