@@ -19,7 +19,7 @@ import yaml
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_batchirl import BatchIRL, cli, load_demonstrations
-from sb3_batchirl.cli import train, zoo_integration
+from sb3_batchirl.cli import runs, train, zoo_integration
 from sb3_batchirl.cli.commands import main_collect, main_enjoy, main_evaluate
 from sb3_batchirl.cli.configs import load_config, parse_params
 
@@ -79,8 +79,12 @@ def test_train_writes_the_zoo_layout(workdir: Path) -> None:
     assert rows[0]["policy"] == "TRIL" and rows[0]["margin"] == "" and rows[1]["qp_status"] == "optimal"
     assert float(rows[1]["distance"]) == pytest.approx(model.history[1].distance)
     with (run / "reward_weights.csv").open() as f:
-        weights = [float(r["weight"]) for r in csv.DictReader(f)]
-    np.testing.assert_allclose(weights, model.weights)
+        rows = list(csv.DictReader(f))
+    np.testing.assert_allclose([float(r["weight"]) for r in rows], model.weights)
+    n_actions = 3  # MountainCar: TRIL's state features, then one entry per action
+    names = [f"tril_{j}" for j in range(len(rows) - n_actions)] + [f"action={a}" for a in range(n_actions)]
+    assert [r["feature"] for r in rows] == names
+    assert not (run.parent / f"{ENV}_1{runs.INCOMPLETE}").exists(), "the finished run was renamed into place"
     env = gym.make(ENV)
     env.reset(seed=0)
     th.set_num_threads(1)  # acting with a small network: one thread is far faster on a busy CPU
@@ -150,27 +154,29 @@ def test_collect_from_a_saved_model(workdir: Path) -> None:
 def test_run_ids_increment_as_the_zoos(tmp_path: Path) -> None:
     for name in (f"{ENV}_1", f"{ENV}_4", f"{ENV}_9_old", f"{ENV}_x", "Acrobot-v1_12", f"Big{ENV}_30"):
         (tmp_path / "batchirl" / name).mkdir(parents=True)
-    assert train.latest_run_id(tmp_path / "batchirl", ENV) == 4
-    run = train.new_run_dir(tmp_path, ENV)
-    assert run == tmp_path / "batchirl" / f"{ENV}_5" and (run / ENV).is_dir()
+    assert runs.latest_run_id(tmp_path / "batchirl", ENV) == 4
+    run = runs.new_run_dir(tmp_path, ENV, "batchirl")
+    assert run == tmp_path / "batchirl" / f"{ENV}_5{runs.INCOMPLETE}" and (run / ENV).is_dir()
+    assert runs.latest_run_id(tmp_path / "batchirl", ENV) == 4, "an unfinished run is not the latest"
+    assert runs.new_run_dir(tmp_path, ENV, "batchirl").name == f"{ENV}_6{runs.INCOMPLETE}", "5 is reserved"
+    assert runs.finish_run(run, ENV) == tmp_path / "batchirl" / f"{ENV}_5"
+    assert runs.latest_run_id(tmp_path / "batchirl", ENV) == 5
 
 
 @pytest.mark.parametrize(
     ("argv", "match"),
     [
         (["--env", "Pendulum-v1"], r"unknown env id 'Pendulum-v1'; known env ids"),
-        (["--env", ENV, "-params", "tril_kwargs.max_stpes:3"], r"config error: .*unknown key 'max_stpes'"),
-        (["--env", ENV, "-params", "gamma"], r"config error: override 'gamma' must look like key:value"),
+        (["--env", ENV, "-params", "tril_kwargs.max_stpes:3"], r"ConfigError: -params: unknown key 'max_stpes'"),
+        (["--env", ENV, "-params", "gamma"], r"ConfigError: override 'gamma' must look like key:value"),
         (["--env", ENV, "--demos", "nope.npz"], r"--demos 'nope.npz': no such file"),
-        (
-            ["--env", ENV, "--n-trajectories", "500"],
-            r"cannot build BatchIRL: n_trajectories must be in \[1, 100\], got 500",
-        ),
+        (["--env", ENV, "--n-trajectories", "500"], r"ValueError: n_trajectories must be in \[1, 100\], got 500"),
     ],
 )
 def test_train_errors_are_messages(argv: list[str], match: str, tmp_path: Path) -> None:
-    with pytest.raises(SystemExit, match=match):
-        train.main([*argv, "-f", str(tmp_path)])
+    with pytest.raises(SystemExit, match=f"^sb3_batchirl train: .*{match}") as raised:
+        cli.main(["train", *argv, "-f", str(tmp_path)])
+    assert "\n" not in str(raised.value.code)
     assert not (tmp_path / "batchirl").exists() or not any((tmp_path / "batchirl").iterdir()), "no half-made run"
 
 
@@ -182,12 +188,17 @@ def test_run_command_errors_are_messages(workdir: Path, tmp_path: Path) -> None:
     if importlib.util.find_spec("moviepy") is None:
         with pytest.raises(SystemExit, match="--record needs moviepy"):
             main_enjoy(["--env", ENV, "-f", str(workdir / "logs"), "--record", "--n-episodes", "1"])
-    if importlib.util.find_spec("pygame") is None:
-        with pytest.raises(SystemExit, match=r"cannot render .*pygame.*--no-render"):
-            main_enjoy(["--env", ENV, "-f", str(workdir / "logs"), "--n-episodes", "1"])
     if importlib.util.find_spec("tensorboard") is None:
         with pytest.raises(SystemExit, match="needs tensorboard"):
             train.main(["--env", ENV, "-tb", str(tmp_path / "tb"), "-f", str(tmp_path)])
+
+
+def test_enjoy_without_pygame_runs_unrendered(workdir: Path) -> None:
+    if importlib.util.find_spec("pygame") is not None:
+        pytest.skip("pygame is installed: enjoy renders")
+    out = _run(["enjoy", "--env", ENV, "-f", "logs", "--n-episodes", "1"], workdir)
+    assert out.stderr.count("running without rendering") == 1 and "pygame" in out.stderr
+    assert "episode 1: return" in out.stdout
 
 
 def test_dispatcher_lists_every_command(capsys: pytest.CaptureFixture[str]) -> None:

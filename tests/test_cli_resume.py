@@ -71,8 +71,9 @@ def test_sigkill_mid_iteration_then_resume_matches_uninterrupted(tmp_path: Path)
         stderr=subprocess.PIPE,
         text=True,
     )
-    run_dir = killed / "batchirl" / "MountainCar-v0_1"
-    checkpoint = run_dir / "checkpoint.zip"
+    run_dir = killed / "batchirl" / "MountainCar-v0_1"  # its name once finished; until then it is .incomplete
+    unfinished = killed / "batchirl" / "MountainCar-v0_1.incomplete"
+    checkpoint = unfinished / "checkpoint.zip"
     try:
         deadline = time.monotonic() + 300
         while not (checkpoint.exists() and read_checkpoint(checkpoint).iterations_done >= 1):
@@ -88,9 +89,9 @@ def test_sigkill_mid_iteration_then_resume_matches_uninterrupted(tmp_path: Path)
         proc.communicate()
     state = read_checkpoint(checkpoint)
     assert (state.iterations_done, state.finished) == (1, False)
-    assert not (run_dir / "MountainCar-v0.zip").exists()
+    assert not (unfinished / "MountainCar-v0.zip").exists() and not run_dir.exists(), "not the latest run yet"
 
-    out = subprocess.run(
+    out = subprocess.run(  # the run as the user will call it: --resume finds its .incomplete folder
         [sys.executable, "-m", "sb3_batchirl", "train", "--resume", str(run_dir)],
         env=_env(),
         capture_output=True,
@@ -98,6 +99,7 @@ def test_sigkill_mid_iteration_then_resume_matches_uninterrupted(tmp_path: Path)
         timeout=600,
     )
     assert out.returncode == 0, out.stderr[-3000:]
+    assert (run_dir / "MountainCar-v0.zip").is_file() and not unfinished.exists()
     _train(tmp_path / "straight")
     reference = tmp_path / "straight" / "batchirl" / "MountainCar-v0_1"
     assert _rows(run_dir / "history.csv") == _rows(reference / "history.csv")

@@ -225,7 +225,9 @@ def build_parser() -> argparse.ArgumentParser:
     """The ``train`` flags, named as the zoo's ``train.py`` names them where they apply."""
     parser = make_parser("train", DESCRIPTION)
     parser.add_argument("--env", default="CartPole-v1", help="env id: a top-level key of the config")
-    parser.add_argument("--conf-file", default=str(DEFAULT_CONFIG), help="zoo-style YAML (the shipped one, wherever installed)")
+    parser.add_argument(
+        "--conf-file", default=str(DEFAULT_CONFIG), help="zoo-style YAML (the shipped one, wherever installed)"
+    )
     parser.add_argument("--demos", default="bundled", help="'bundled' or a demonstrations .npz (see `collect`)")
     parser.add_argument("--n-trajectories", type=int, default=None, help="trajectories to keep (None: the config's)")
     parser.add_argument("--seed", type=int, default=0, help="seed (-1: draw one, as the zoo)")
