@@ -98,15 +98,24 @@ def test_float_tags_become_ints_where_ints_are_wanted(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("params", "match"),
     [
-        (["gama:0.9"], r"unknown key 'gama'; allowed keys: \[.*'gamma'.*'n_timesteps'"),
-        (["tril_kwargs.max_stpes:10"], r"tril_kwargs: unknown key 'max_stpes'; allowed keys: \[.*'max_steps'"),
+        (
+            ["gama:0.9"],
+            r"-params: unknown key 'gama' \(did you mean gamma\?\); allowed keys: \[.*'gamma'.*'n_timesteps'",
+        ),
+        (
+            ["tril_kwargs.max_stpes:10"],
+            r"-params: tril_kwargs: unknown key 'max_stpes' \(did you mean max_steps\?\); allowed keys: \[.*'tol'",
+        ),
         (["estimator_kwargs.foo:1"], r"estimator_kwargs: unknown key 'foo'; allowed keys: \[.*'net_arch'"),
-        (["solver_kwargs.buffer_size:10"], r"solver_kwargs: unknown key 'buffer_size'; allowed keys: \[.*'tau'"),
+        (
+            ["solver_kwargs.buffer_size:10"],
+            r"solver_kwargs: unknown key 'buffer_size'( \(did you mean \w+\?\))?; allowed keys: \[.*'tau'",
+        ),
         (["policy_kwargs.foo:1"], r"policy_kwargs: unknown key 'foo'; allowed keys: \['activation_fn'"),
-        (["seed:3"], r"'seed' cannot be set in a config \(set it on the command line with --seed\)"),
-        (["tril_kwargs.seed:3"], r"tril_kwargs: key 'seed' cannot be set in a config \(BatchIRL passes it"),
+        (["seed:3"], r"-params: key 'seed' cannot be set with -params \(set it on the command line with --seed\)"),
+        (["tril_kwargs.seed:3"], r"-params: tril_kwargs: key 'seed' cannot be set with -params \(BatchIRL passes it"),
         (["solver_kwargs.gamma:0.5"], r"solver_kwargs: key 'gamma' cannot be set"),
-        (["solver_kwargs.patience:2"], r"'patience' cannot be set in a config \(unused"),
+        (["solver_kwargs.patience:2"], r"'patience' cannot be set with -params \(unused"),
         (["policy_kwargs.bcq_threshold:0.1"], r"set solver_kwargs.bcq_threshold"),
         (["gamma:high"], r"'gamma' must be of type .*float.*, got str 'high'"),
         (["n_trajectories:2.5"], r"'n_trajectories' must be of type int \| None"),

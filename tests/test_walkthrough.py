@@ -28,6 +28,7 @@ TINY_PARAMS = [
     "tril_kwargs.eval_interval:25",
     "estimator_kwargs.max_steps:50",
     "estimator_kwargs.eval_interval:25",
+    "solver_kwargs.behaviour_steps:20",
 ]
 TINY_DQN = "".join(
     f"{env}:\n  n_timesteps: 200\n  policy: MlpPolicy\n  learning_starts: 50\n  buffer_size: 1000\n"
@@ -49,6 +50,7 @@ TINY: dict[str, list[str]] = {
         "1",
         "-params",
         "solver_steps:20",
+        "solver_kwargs:dict(behaviour_steps=20)",
         "tril_kwargs:dict(max_steps=50, eval_interval=25)",
         "estimator_kwargs:dict(max_steps=50, eval_interval=25)",
     ],

@@ -314,19 +314,21 @@ def check_override_keys(overrides: Mapping[str, Any], estimator: str = "dsfn") -
     targets = _nested_targets(estimator)
     for key, value in overrides.items():
         if key in CLI_KEYS:
-            raise ConfigError(f"-params: key {key!r} cannot be set with -params (use {CLI_KEYS[key]})")
+            raise ConfigError(
+                f"-params: key {key!r} cannot be set with -params (set it on the command line with {CLI_KEYS[key]})"
+            )
         if key not in known:
             hint = _nested_key_hint(key, estimator) or _close(key, known)
-            raise ConfigError(f"-params: unknown key {key!r}{hint}; allowed top-level keys: {known}")
+            raise ConfigError(f"-params: unknown key {key!r}{hint}; allowed keys: {known}")
         if key in targets and isinstance(value, Mapping):
             func, excluded = targets[key]
             allowed = sorted(allowed_keys(func, exclude=tuple(excluded)))
             for sub in value:
                 if sub in excluded:
-                    raise ConfigError(f"-params: key {key}.{sub} cannot be set ({excluded[sub]})")
+                    raise ConfigError(f"-params: {key}: key {sub!r} cannot be set with -params ({excluded[sub]})")
                 if sub not in allowed:
                     raise ConfigError(
-                        f"-params: unknown key {sub!r} in {key}{_close(sub, allowed)}; allowed keys: {allowed}"
+                        f"-params: {key}: unknown key {sub!r}{_close(sub, allowed)}; allowed keys: {allowed}"
                     )
 
 
