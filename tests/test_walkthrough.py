@@ -15,6 +15,7 @@ import re
 import shlex
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -36,7 +37,7 @@ TINY_DQN = "".join(
 )
 #: Flags appended to each command (by its name) so that it runs in seconds; files go to the working folder.
 TINY: dict[str, list[str]] = {
-    "train": ["-params", *TINY_PARAMS],
+    "train": ["--eval-episodes", "1", "-params", *TINY_PARAMS],
     "quickstart": ["--eval-episodes", "2", "-params", *TINY_PARAMS],
     "collect": ["--n-trajectories", "3", "--random-episodes", "2"],
     "evaluate": ["--n-episodes", "1"],
@@ -123,7 +124,9 @@ def test_every_readme_command_runs_in_a_fresh_folder(tmp_path: Path) -> None:
             continue
         extra = [] if "--out" in command else OUT_DEFAULTS.get(name, [])
         argv = [*command, *extra, *TINY.get(name, [])]
+        began = time.perf_counter()
         result = _run(argv, tmp_path)
+        print(f"{time.perf_counter() - began:6.1f}s  {shlex.join(argv)}")  # shown with -s: where the time goes
         shown = f"`{shlex.join(argv)}` (exit {result.returncode}):\n{result.stdout[-2000:]}\n{result.stderr[-4000:]}"
         assert result.returncode == 0 and "Traceback" not in result.stderr, shown
         if not name.startswith("zoo "):

@@ -9,7 +9,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable
 
-from sb3_batchirl.cli.common import run_command
+from sb3_batchirl.cli.common import DEBUG_FLAG, run_command
 
 #: command -> (module, entry function, one-line help)
 COMMANDS: dict[str, tuple[str, str, str]] = {
@@ -44,6 +44,8 @@ def main(argv: list[str] | None = None) -> None:
     :param argv: the arguments after the program name (default ``sys.argv[1:]``)
     """
     args = sys.argv[1:] if argv is None else list(argv)
+    if args[:1] == [DEBUG_FLAG]:  # `python -m sb3_batchirl --debug train ...`: the flag goes with the command
+        args = [*args[1:], DEBUG_FLAG]
     if not args or args[0] in ("-h", "--help") or args[0] not in COMMANDS:
         print(usage())
         if args and args[0] not in ("-h", "--help"):

@@ -76,7 +76,7 @@ def train_expert(
 
 def evaluate_expert(model: Any, env_id: str, n_episodes: int = 50, seed: int = 0) -> tuple[float, float]:
     """Greedy mean and standard deviation of the return of ``model`` over ``n_episodes``."""
-    env = gym.make(env_id)
+    env = Monitor(gym.make(env_id))  # evaluate_policy reads the returns through the Monitor (and warns without it)
     env.reset(seed=seed)
     mean, std = evaluate_policy(model, env, n_eval_episodes=n_episodes, deterministic=True)
     return float(mean), float(std)  # type: ignore[arg-type]  # (mean, std) without return_episode_rewards
