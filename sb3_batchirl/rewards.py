@@ -60,10 +60,10 @@ class LearnedReward:
         obs = obs_array_to_tensor(raw[None] if single else raw, self.observation_space, self.device)
         acts = th.as_tensor(np.asarray(actions).reshape(-1), device=self.device).long()
         if acts.shape[0] != obs.shape[0]:
-            shape = ", ".join(map(str, self.observation_space.shape or ()))
+            shape = tuple(self.observation_space.shape or ())
             raise ValueError(
                 f"got {obs.shape[0]} observations but {acts.shape[0]} actions: pass a batch of observations of shape "
-                f"(B, {shape}) with B actions, or one observation of shape ({shape}) with one action"
+                f"(B, {', '.join(map(str, shape))}) with B actions, or one observation of shape {shape} with one action"
             )
         if acts.numel() and (acts.min() < 0 or acts.max() >= self.feature_map.n_actions):
             raise ValueError(f"actions must be in [0, {self.feature_map.n_actions})")

@@ -53,7 +53,7 @@ def test_loader_is_cached_and_read_only(model: SepsisModel) -> None:
 
 def test_missing_package_names_the_install_command(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(sepsis.importlib.util, "find_spec", lambda name: None)
-    with pytest.raises(ImportError, match=r"pip install .*sb3_batchirl\[sepsis\].*--no-deps icu-sepsis"):
+    with pytest.raises(ImportError, match=r'pip install --no-deps "icu-sepsis==2.0.1"'):  # never its legacy gym
         load_sepsis_model()
 
 

@@ -9,6 +9,7 @@ them is the command line's job (``python -m sb3_batchirl experts train``).
 from __future__ import annotations
 
 import json
+import pickle
 from pathlib import Path
 from typing import Any
 
@@ -62,7 +63,10 @@ def load_expert(env_id: str, path_stem: str | Path | None = None, device: str = 
         state = th.load(weights, map_location=device, weights_only=True)
         model.policy.load_state_dict(state)
     except Exception as err:  # UnpicklingError, RuntimeError (zip or shapes), KeyError, ...: all a bad weights file
-        reason = " ".join(str(err).split())[:300]
+        # torch's own text for a refused pickle suggests weights_only=False, the one thing never to do with it
+        unsafe = isinstance(err, pickle.UnpicklingError)
+        reason = "it holds objects other than tensors, which are never unpickled" if unsafe else str(err)
+        reason = " ".join(reason.split())[:300]
         raise ModelFileError(
             f"{str(weights)!r} is not the policy weights of the expert its .json describes "
             f"({type(err).__name__}: {reason})"
