@@ -114,6 +114,7 @@ def test_the_readme_lists_commands_and_the_parser_finds_them() -> None:
     assert {"train", "evaluate", "enjoy", "collect"} <= names, f"the README's command lines: {sorted(names)}"
 
 
+@pytest.mark.slow  # a dozen subprocesses: 141-151 s on this shared 2-core machine under load
 def test_every_readme_command_runs_in_a_fresh_folder(tmp_path: Path) -> None:
     (tmp_path / "tiny_dqn.yml").write_text(TINY_DQN)
     have_zoo = importlib.util.find_spec("rl_zoo3") is not None
