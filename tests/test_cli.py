@@ -167,7 +167,10 @@ def test_run_ids_increment_as_the_zoos(tmp_path: Path) -> None:
     ("argv", "match"),
     [
         (["--env", "Pendulum-v1"], r"unknown env id 'Pendulum-v1'; known env ids"),
-        (["--env", ENV, "-params", "tril_kwargs.max_stpes:3"], r"ConfigError: -params: unknown key 'max_stpes'"),
+        (
+            ["--env", ENV, "-params", "tril_kwargs.max_stpes:3"],
+            r"ConfigError: -params: tril_kwargs: unknown key 'max_stpes' \(did you mean max_steps\?\)",
+        ),
         (["--env", ENV, "-params", "gamma"], r"ConfigError: override 'gamma' must look like key:value"),
         (["--env", ENV, "--demos", "nope.npz"], r"--demos 'nope.npz': no such file"),
         (["--env", ENV, "--n-trajectories", "500"], r"ValueError: n_trajectories must be in \[1, 100\], got 500"),
