@@ -71,8 +71,9 @@ def run(env_id: str, seed: int, n_trajectories: int) -> dict[str, Any]:
     model = BatchIRL(
         "MlpPolicy", load_demonstrations(env_id).subsample(n_trajectories, seed=seed), seed=seed, device="cpu"
     ).learn()
-    train, fm = model._train, model._feature_map
-    assert fm is not None  # learn() built it
+    train = model.run_state.train
+    fm = model.run_state.feature_map
+    assert train is not None and fm is not None and model.run_state.val is not None  # learn() made them
     starts = train.flat()["observations"][train.traj_starts]
     policies: dict[str, Any] = {"expert": load_expert(env_id)}
     policies.update({f"iterate_{i}": model.iterate_policy(i) for i in range(len(model.history))})
@@ -87,7 +88,7 @@ def run(env_id: str, seed: int, n_trajectories: int) -> dict[str, Any]:
             train,
             fm,
             gamma=model.gamma,
-            validation_buffer=model._val,
+            validation_buffer=model.run_state.val,
             seed=seed,
             device="cpu",
             **_variant_kwargs(variant, model, env_id),

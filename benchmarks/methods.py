@@ -92,7 +92,8 @@ class RandomPolicy:
     """
 
     def __init__(self, observation_space: spaces.Space, action_space: spaces.Discrete, seed: int = 0) -> None:
-        self.observation_space, self.action_space = observation_space, action_space
+        self.observation_space = observation_space
+        self.action_space = action_space
         self._rng = np.random.default_rng(seed)
 
     def predict(

@@ -48,13 +48,15 @@ def _dsfn_accuracy(model: Any, env_id: str, seed: int) -> dict[str, float]:
     """Relative error of the estimator's mu for the expert, pi_0 and each iterate vs Monte Carlo."""
     from sb3_batchirl.data.experts import load_expert
 
-    starts = model._train.flat()["observations"][model._train.traj_starts]
-    fm = model._feature_map
+    run = model.run_state  # the split, feature map and estimator of the run just made
+    assert run.train is not None and run.feature_map is not None and run.estimator is not None
+    starts = run.train.flat()["observations"][run.train.traj_starts]
+    fm = run.feature_map
     errors = {}
     policies = {"expert": load_expert(env_id)}
     policies.update({f"iterate_{i}": model.iterate_policy(i) for i in range(len(model.history))})
     for name, policy in policies.items():
-        estimate = model._estimator.evaluate(policy, warm_start=True).mu
+        estimate = run.estimator.evaluate(policy, warm_start=True).mu
         truth, _ = monte_carlo_feature_expectations(policy, env_id, fm, model.gamma, start_states=starts, seed=seed)
         errors[name] = _rel_error(np.asarray(estimate), truth)
     return errors

@@ -117,7 +117,7 @@ def bare_ddqn_update(buffer: DemonstrationBuffer, behaviour: str, seed: int = 0)
 
     model = _offline_ddqn(buffer, behaviour, seed)
     model.train(1, ODQN_BATCH)  # fits the scale (and the behaviour network) and packs the data
-    packed, _ = model._data
+    packed, _ = model.packed_data()
     d = model.policy.obs_dim
     masks = packed[:, 2 * d + 2 :] > 0.5 if behaviour == "bcq" else None
     q_net = copy.deepcopy(model.q_net)
@@ -151,7 +151,7 @@ def behaviour_fit_seconds(buffer: DemonstrationBuffer, seed: int = 0) -> float:
     """Seconds of OfflineDDQN's one-off BCQ behaviour fit (its default ``behaviour_steps``), for the record."""
     model = _offline_ddqn(buffer, "bcq", seed)
     began = time.perf_counter()
-    model._prepare_data()
+    model.packed_data()  # the first call fits the behaviour network
     return time.perf_counter() - began
 
 
@@ -176,7 +176,8 @@ def dsfn_update(buffer: DemonstrationBuffer, mode: str, steps: int, seed: int = 
         return np.full((len(o), n), 1.0 / n)
 
     def run(k: int) -> None:
-        dsfn.max_steps = dsfn.eval_interval = k
+        dsfn.max_steps = k
+        dsfn.eval_interval = k
         dsfn.evaluate(uniform)
 
     return run

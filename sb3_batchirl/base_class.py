@@ -19,7 +19,7 @@ import os
 import time
 import warnings
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, ClassVar
@@ -37,6 +37,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_batchirl.common.activations import ACTIVATIONS, resolve_activation
 from sb3_batchirl.common.save_util import ModelFileError, load_archive, save_archive, space_from_dict, space_to_dict
+from sb3_batchirl.common.type_aliases import RewardFn
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.data.io import DemonstrationFileError
 
@@ -74,7 +75,8 @@ class OfflineProgressBarCallback(BaseCallback):
         self._task = self._progress.add_task("gradient steps", total=total)
         self._progress.start()
         # Redrawing ~100 times per run is plenty; a per-step update would cost more than a gradient step.
-        self._every, self._pending = max(1, total // 100), 0
+        self._every = max(1, total // 100)
+        self._pending = 0
 
     def _on_step(self) -> bool:
         self._pending += 1
@@ -143,9 +145,7 @@ def as_demonstration_buffer(buffer: Any, name: str = "buffer") -> DemonstrationB
     raise TypeError(f"{name} must be a DemonstrationBuffer, an SB3 ReplayBuffer or a path, got {type(buffer).__name__}")
 
 
-def relabel_rewards(
-    buffer: DemonstrationBuffer, reward_fn: Callable[[np.ndarray, np.ndarray], Any] | None, device: th.device
-) -> th.Tensor:
+def relabel_rewards(buffer: DemonstrationBuffer, reward_fn: RewardFn | None, device: th.device) -> th.Tensor:
     """(N,) float32 rewards of every transition: ``reward_fn(raw obs, actions)`` in one vectorised call, or the
     buffer's own rewards when ``reward_fn`` is None.
 
@@ -223,7 +223,8 @@ class OfflineLearnMixin(BaseAlgorithm):
             self.ep_info_buffer = deque(maxlen=self._stats_window_size)
             self.ep_success_buffer = deque(maxlen=self._stats_window_size)
         if reset_num_timesteps:
-            self.num_timesteps, self._episode_num = 0, 0
+            self.num_timesteps = 0
+            self._episode_num = 0
         else:
             total_timesteps += self.num_timesteps
         self._total_timesteps = int(total_timesteps)
@@ -349,7 +350,8 @@ class OfflineLearnMixin(BaseAlgorithm):
             if buf is None:
                 continue
             if getattr(self, "observation_space", None) is None:
-                self.observation_space, self.action_space = buf.observation_space, buf.action_space
+                self.observation_space = buf.observation_space
+                self.action_space = buf.action_space
             elif (buf.observation_space, buf.action_space) != (self.observation_space, self.action_space):
                 owner = "env's" if self.env is not None else "model's"
                 raise ValueError(

@@ -1,14 +1,16 @@
 """The learned reward ``R_w(s, a) = w . phi(s, a)`` and wrappers that put it into gymnasium and SB3 envs.
 
-``LearnedReward`` is a plain callable ``(obs, actions) -> rewards`` (numpy in, numpy out, batched),
-so any code can use it. ``LearnedRewardWrapper`` (a gymnasium env) and ``LearnedRewardVecEnvWrapper``
-(an SB3 VecEnv) replace the env's reward by it and keep the original in ``info["original_reward"]``,
-so any SB3 algorithm can train online on the learned reward while you still score the true return.
+``LearnedReward`` is a plain callable ``(obs, actions) -> rewards`` (numpy in, numpy out, batched), a
+:class:`~sb3_batchirl.common.type_aliases.RewardFn`, so any code can use it; it also takes imitation's
+``(obs, acts, next_obs, dones)`` call, so it can stand wherever imitation wants a ``RewardFn``.
+``LearnedRewardWrapper`` (a gymnasium env) and ``LearnedRewardVecEnvWrapper`` (an SB3 VecEnv) replace the
+env's reward by it and keep the original in ``info["original_reward"]``, so any SB3 algorithm can train
+online on the learned reward while you still score the true return.
 """
 
 from __future__ import annotations
 
-from typing import Any, Protocol
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -18,13 +20,10 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
 from sb3_batchirl.common.preprocessing import obs_array_to_tensor
+from sb3_batchirl.common.type_aliases import RewardFn
 from sb3_batchirl.features import StateActionFeatures
 
-
-class RewardFn(Protocol):
-    """A batched reward: (B, *obs_shape) observations and (B,) actions -> (B,) rewards."""
-
-    def __call__(self, observations: np.ndarray, actions: np.ndarray) -> np.ndarray: ...
+__all__ = ["LearnedReward", "LearnedRewardVecEnvWrapper", "LearnedRewardWrapper", "RewardFn"]
 
 
 class LearnedReward:
@@ -52,12 +51,28 @@ class LearnedReward:
         self.device = th.device(device)
         self._w = th.as_tensor(w, dtype=th.float32, device=self.device)
 
-    def __call__(self, observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        """Rewards of (B, *obs_shape) observations and (B,) actions, as a (B,) float32 array."""
+    def __call__(
+        self,
+        observations: np.ndarray,
+        actions: np.ndarray,
+        next_observations: np.ndarray | None = None,
+        dones: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Rewards of (B, *obs_shape) observations and (B,) actions, as a (B,) float32 array.
+
+        :param observations: the states ``s`` the actions were taken in
+        :param actions: the actions ``a``
+        :param next_observations: accepted for imitation's ``RewardFn`` call ``(obs, acts, next_obs, dones)``;
+            ``R(s, a)`` does not read it (only its length is checked)
+        :param dones: likewise accepted and only checked for length
+        """
         obs = obs_array_to_tensor(np.asarray(observations), self.observation_space, self.device)
         acts = th.as_tensor(np.asarray(actions).reshape(-1), device=self.device).long()
         if acts.shape[0] != obs.shape[0]:
             raise ValueError(f"got {obs.shape[0]} observations but {acts.shape[0]} actions")
+        for name, extra in (("next_observations", next_observations), ("dones", dones)):
+            if extra is not None and len(extra) != obs.shape[0]:
+                raise ValueError(f"got {obs.shape[0]} observations but {len(extra)} {name}")
         if acts.numel() and (acts.min() < 0 or acts.max() >= self.feature_map.n_actions):
             raise ValueError(f"actions must be in [0, {self.feature_map.n_actions})")
         with th.no_grad():

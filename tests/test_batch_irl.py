@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +19,8 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.logger import configure
 
 from sb3_batchirl import BatchIRL, DemonstrationBuffer, LearnedRewardWrapper, load_demonstrations
+from sb3_batchirl.common.type_aliases import Estimator, FeatureExpectationEstimate
+from sb3_batchirl.irl.checkpoint import data_fingerprint
 
 TINY: dict[str, Any] = {
     "n_iterations": 2,
@@ -41,7 +45,7 @@ def test_learn_records_every_iteration(model: BatchIRL) -> None:
     assert [row.iteration for row in model.history] == [0, 1, 2]
     assert model.history[0].policy == "TRIL" and model.history[0].weights is None
     for row in model.history[1:]:
-        assert len(row.weights) == len(row.mu) == model._feature_map.dim
+        assert len(row.weights) == len(row.mu) == model.feature_map.dim
         assert np.linalg.norm(row.weights) == pytest.approx(1.0, abs=1e-6)
         assert row.qp_status in ("optimal", "infeasible", "degenerate")
         assert 0.0 <= row.val_accuracy <= 1.0
@@ -94,6 +98,51 @@ def test_save_load_round_trip(model: BatchIRL, tmp_path: Path) -> None:
         [sys.executable, "-c", code, str(tmp_path / "obs.npy")], capture_output=True, text=True, check=True
     )
     assert out.stdout.strip() == "".join(map(str, model.predict(obs)[0]))
+
+
+def _as_version_1(src: Path, dst: Path) -> None:
+    """Rewrite a model file as format version 1 wrote it: no description of the feature map in the header."""
+    with zipfile.ZipFile(src) as archive:
+        members = {name: archive.read(name) for name in archive.namelist()}
+    header = json.loads(members["header.json"])
+    del header["feature_map"]
+    members["header.json"] = json.dumps({**header, "format_version": 1}).encode()
+    with zipfile.ZipFile(dst, "w") as archive:
+        for name, data in members.items():
+            archive.writestr(name, data)
+
+
+@pytest.mark.parametrize("kind", ["dsfn_tril", "lstd_mu_handmade"])
+def test_run_state_estimator_and_self_described_features(
+    kind: str, model: BatchIRL, demos: DemonstrationBuffer, tmp_path: Path
+) -> None:
+    if kind == "lstd_mu_handmade":
+        small = {"n_iterations": 1, "solver_steps": 20, "tril_kwargs": {"max_steps": 50, "eval_interval": 50}}
+        model = BatchIRL("MlpPolicy", demos, seed=0, device="cpu", estimator="lstd_mu", features="handmade", **small)
+        model.learn()
+    run = model.run_state
+    assert model.history is run.history and model.feature_map is run.feature_map and model.tril is run.tril
+    assert run.train is not None and run.val is not None and run.fingerprint == data_fingerprint(run.train, run.val)
+    assert isinstance(run.estimator, Estimator)
+    assert isinstance(run.estimator.evaluate(model.policy), FeatureExpectationEstimate)
+    extras = {tuple(sorted(row.extra)) for row in model.history}
+    if kind == "lstd_mu_handmade":  # closed form: no steps, no TD error, no state to checkpoint
+        assert extras == {("off_support_mass",)} and {row.estimator_steps for row in model.history} == {0}
+        assert run.estimator.training_state() == {}
+    else:
+        assert extras == {("off_support_mass", "val_td_error")} and model.history[1].estimator_steps > 0
+    model.save(tmp_path / "v2.zip")
+    with zipfile.ZipFile(tmp_path / "v2.zip") as archive:
+        header = json.loads(archive.read("header.json"))
+    basis = "gaussian_grid" if kind == "lstd_mu_handmade" else "tril_encoder"  # MountainCar's hand-made basis
+    assert header["format_version"] == 2 and header["feature_map"]["state_features"]["kind"] == basis
+    _as_version_1(tmp_path / "v2.zip", tmp_path / "v1.zip")
+    obs = np.random.default_rng(0).uniform([-1.2, -0.07], [0.6, 0.07], size=(32, 2)).astype(np.float32)
+    actions = np.arange(32) % 3
+    for name in ("v2.zip", "v1.zip"):  # version 1 files are still read: the map is described from its tensors
+        loaded = BatchIRL.load(tmp_path / name, device="cpu")
+        assert loaded.feature_map is not None and loaded.feature_map.config() == header["feature_map"]
+        np.testing.assert_array_equal(loaded.learned_reward(obs, actions), model.learned_reward(obs, actions))
 
 
 def test_same_seed_same_result(demos: DemonstrationBuffer, model: BatchIRL) -> None:

@@ -285,7 +285,8 @@ class _Counting:
     """A callable policy that records how often it is called."""
 
     def __init__(self, out) -> None:
-        self.out, self.calls = out, 0
+        self.out = out
+        self.calls = 0
 
     def __call__(self, obs):
         self.calls += 1

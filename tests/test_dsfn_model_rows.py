@@ -99,8 +99,8 @@ def test_batchirl_takes_the_tril_model_by_name_and_saves_it_by_name(tmp_path) ->
     demos = load_demonstrations("MountainCar-v0", n_trajectories=4, seed=0)
     kwargs = {**TINY, "estimator_kwargs": {**TINY["estimator_kwargs"], "transition_model": "tril"}}
     model = BatchIRL("MlpPolicy", demos, seed=0, device="cpu", **kwargs).learn()
-    assert model._estimator.support_weight == 0.0  # the model rows value untaken actions, not the prior
-    assert len(model._estimator.train.obs) == 3 * len(model._train.flat()["observations"])
+    assert model.run_state.estimator.support_weight == 0.0  # the model rows value untaken actions, not the prior
+    assert len(model.run_state.estimator.train.obs) == 3 * len(model.run_state.train.flat()["observations"])
     model.save(tmp_path / "m.zip")
     loaded = BatchIRL.load(tmp_path / "m.zip", device="cpu")
     assert loaded.estimator_kwargs["transition_model"] == "tril"

@@ -77,11 +77,13 @@ class ChainEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[int, dict]:
         super().reset(seed=seed)
-        self.s, self.t = 2, 0
+        self.s = 2
+        self.t = 0
         return self.s, {}
 
     def step(self, action: Any) -> tuple[int, float, bool, bool, dict]:
-        self.s, self.t = _step(self.s, int(action)), self.t + 1
+        self.s = _step(self.s, int(action))
+        self.t = self.t + 1
         return self.s, END_REWARD.get(self.s, 0.0), self.s in END_REWARD, self.t >= 10, {}
 
 

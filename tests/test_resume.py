@@ -77,8 +77,8 @@ def assert_same_run(got: BatchIRL, want: BatchIRL) -> None:
     assert _equal(got.policy.state_dict(), want.policy.state_dict())
     assert _equal(got.iterate_states, want.iterate_states)
     assert _equal(got.tril.network.state_dict(), want.tril.network.state_dict())
-    assert _equal(got._solver.training_state(), want._solver.training_state())
-    assert _equal(got._estimator.training_state(), want._estimator.training_state())
+    assert _equal(got.run_state.solver.training_state(), want.run_state.solver.training_state())
+    assert _equal(got.run_state.estimator.training_state(), want.run_state.estimator.training_state())
 
 
 def crash_on_call(

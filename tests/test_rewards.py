@@ -47,6 +47,17 @@ def test_learned_reward_is_linear_in_features() -> None:
         LearnedReward(reward.feature_map, np.full(10, np.nan), reward.observation_space)
 
 
+def test_learned_reward_takes_imitations_four_argument_call() -> None:
+    """imitation calls a reward as ``(obs, acts, next_obs, dones)``, positionally; ``R(s, a)`` ignores the last two."""
+    reward = _reward()
+    rng = np.random.default_rng(2)
+    obs, next_obs = rng.normal(size=(2, 6, 4)).astype(np.float32)
+    acts, dones = np.array([0, 1, 1, 0, 1, 0]), np.zeros(6, dtype=bool)
+    np.testing.assert_array_equal(reward(obs, acts, next_obs, dones), reward(obs, acts))
+    with pytest.raises(ValueError, match="6 observations but 5 dones"):
+        reward(obs, acts, next_obs, dones[:5])
+
+
 def test_gym_wrapper_reward_equals_learned_reward() -> None:
     reward = _reward()
     env = LearnedRewardWrapper(gym.make("CartPole-v1"), reward)

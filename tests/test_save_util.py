@@ -155,7 +155,7 @@ def test_archive_round_trip_is_bit_exact(saved: tuple[Path, dict[str, Any]]) -> 
         assert all(info.compress_type == zipfile.ZIP_DEFLATED for info in archive.infolist())
     header, loaded = load_archive(path.with_suffix(""), device=torch.device("cpu"), expected_kind="OfflineDDQN")
     assert {k: header[k] for k in HEADER} == HEADER
-    assert header["format"] == "sb3_batchirl" and header["format_version"] == FORMAT_VERSION == 1
+    assert header["format"] == "sb3_batchirl" and header["format_version"] == FORMAT_VERSION == 2
     assert header["package_version"] == __version__ and sorted(header["tensor_sha256"]) == sorted(tensors)
     _assert_same(tensors, loaded)
     # A loaded header can be saved again (the format keys are ours and get rewritten), over the old file.

@@ -2,8 +2,8 @@
 
 Klein, Geist & Pietquin, "Batch, Off-policy and Model-free Apprenticeship Learning", EWRL 2011. LSTD-Q
 (Lagoudakis & Parr, 2003) with the "reward" replaced by the feature vector ``phi(s, a)``: one linear system,
-``d`` right-hand sides. :class:`LSTDMu` mirrors :class:`~sb3_batchirl.dsfn.DSFN`'s ``evaluate`` so the
-max-margin loop can use either estimator.
+``d`` right-hand sides. :class:`LSTDMu` is an :class:`~sb3_batchirl.common.type_aliases.Estimator`, as
+:class:`~sb3_batchirl.dsfn.DSFN` is, so the max-margin loop can use either.
 """
 
 from __future__ import annotations
@@ -41,6 +41,8 @@ class LSTDMuResult:
     :param off_support_mass: mean probability ``pi`` puts on actions other than the data's next action, over
         the transitions whose next action is known (0 for the expert's own actions)
     :param train_seconds: wall-clock seconds of the call
+    :param n_steps: gradient steps taken: 0, the solution is in closed form
+    :param val_td_error: None: nothing is fitted by gradient descent, so there is no validation TD error
     """
 
     mu: np.ndarray
@@ -49,6 +51,8 @@ class LSTDMuResult:
     reg: float
     off_support_mass: float
     train_seconds: float
+    n_steps: int = 0
+    val_td_error: float | None = None
 
 
 class DataPolicy:
@@ -62,11 +66,13 @@ class DataPolicy:
     """
 
     def __init__(self, buffer: DemonstrationBuffer) -> None:
-        self.observation_space, self.n_actions = buffer.observation_space, buffer.n_actions
+        self.observation_space = buffer.observation_space
+        self.n_actions = buffer.n_actions
         flat = obs_array_to_tensor(buffer.flat()["observations"], self.observation_space, th.device("cpu"))
         obs = flat.double().numpy()
         std = obs.std(axis=0)
-        self._mean, self._std = obs.mean(axis=0), np.where(std < 1e-8, 1.0, std)
+        self._mean = obs.mean(axis=0)
+        self._std = np.where(std < 1e-8, 1.0, std)
         states, inverse = np.unique(self._scale(obs), axis=0, return_inverse=True)
         counts = np.zeros((len(states), self.n_actions))
         np.add.at(counts, (inverse.reshape(-1), buffer.flat()["actions"]), 1.0)
@@ -135,13 +141,19 @@ class LSTDMu:
         self.buffer = buffer
         self.feature_map = feature_map
         self.basis = feature_map if basis is None else basis
-        self.gamma, self.reg, self.max_condition = float(gamma), float(reg), float(max_condition)
-        self.n_actions, self.dim, self.basis_dim = buffer.n_actions, int(self.feature_map.dim), int(self.basis.dim)
+        self.gamma = float(gamma)
+        self.reg = float(reg)
+        self.max_condition = float(max_condition)
+        self.n_actions = buffer.n_actions
+        self.dim = int(self.feature_map.dim)
+        self.basis_dim = int(self.basis.dim)
         data = buffer.to_tensors("cpu")
         flat = buffer.flat()
         self._obs_space = buffer.observation_space
-        self._next_obs, self._start_obs = data.next_observations, data.start_observations
-        self._raw_next_obs, self._raw_start_obs = flat["next_observations"], flat["observations"][buffer.traj_starts]
+        self._next_obs = data.next_observations
+        self._start_obs = data.start_observations
+        self._raw_next_obs = flat["next_observations"]
+        self._raw_start_obs = flat["observations"][buffer.traj_starts]
         self._continues = (1.0 - data.terminals.double()).unsqueeze(1)  # c_i: only true terminals cut the sum
         self._next_actions = data.next_actions.numpy()
         self._start_actions = flat["actions"][buffer.traj_starts]
@@ -233,6 +245,18 @@ class LSTDMu:
             off_support_mass=float(1.0 - on.mean()),
             train_seconds=time.perf_counter() - began,
         )
+
+    def training_state(self) -> dict[str, Any]:
+        """Nothing: each :meth:`evaluate` is solved afresh in closed form, so a checkpoint carries no state."""
+        return {}
+
+    def load_training_state(self, state: dict[str, Any]) -> None:
+        """Accept :meth:`training_state`'s empty state (the interface of a learned estimator such as DSFN).
+
+        :raises ValueError: if ``state`` is not empty (it came from another estimator)
+        """
+        if state:
+            raise ValueError(f"LSTD-mu keeps no training state, got entries {sorted(state)}")
 
     def _flat(self, observations: np.ndarray) -> th.Tensor:
         return obs_array_to_tensor(np.asarray(observations), self._obs_space, th.device("cpu"))

@@ -39,7 +39,8 @@ class _StateCumulant(nn.Module):
 
     def __init__(self, source: nn.Module, use_state_method: bool, probe: th.Tensor) -> None:
         super().__init__()
-        self.source, self.use_state_method = source, use_state_method
+        self.source = source
+        self.use_state_method = use_state_method
         self.dim = int(self.state(probe[:1].to(_device(source))).shape[1])
 
     def state(self, observations: th.Tensor) -> th.Tensor:
@@ -59,7 +60,8 @@ class StateReward:
     """
 
     def __init__(self, state_features: _StateCumulant, weights: np.ndarray, observation_space: spaces.Space) -> None:
-        self.state_features, self.observation_space = state_features, observation_space
+        self.state_features = state_features
+        self.observation_space = observation_space
         self.weights = np.asarray(weights, dtype=np.float64)
 
     def __call__(self, observations: np.ndarray, actions: np.ndarray | None = None) -> np.ndarray:
@@ -186,12 +188,18 @@ class SCIRL:
             )
         if not 0.0 <= gamma < 1.0 or n_iterations < 0 or l2 < 0:
             raise ValueError("need 0 <= gamma < 1, n_iterations >= 0 and l2 >= 0")
-        self.buffer, self.gamma = buffer, float(gamma)
+        self.buffer = buffer
+        self.gamma = float(gamma)
         self.feature_map: Any = feature_map
-        self.mu_estimator, self.other_actions = mu_estimator, other_actions
+        self.mu_estimator = mu_estimator
+        self.other_actions = other_actions
         self.heuristic_factor = self.gamma if heuristic_factor is None else float(heuristic_factor)
-        self.learning_rate, self.n_iterations, self.l2 = float(learning_rate), int(n_iterations), float(l2)
-        self.batch_size, self.reg, self.seed = batch_size, float(reg), int(seed)
+        self.learning_rate = float(learning_rate)
+        self.n_iterations = int(n_iterations)
+        self.l2 = float(l2)
+        self.batch_size = batch_size
+        self.reg = float(reg)
+        self.seed = int(seed)
         self._data = buffer.to_tensors("cpu")
         source = feature_map if state_feature_map is None else state_feature_map
         self.state_features = _StateCumulant(source, state_feature_map is None, self._data.observations)

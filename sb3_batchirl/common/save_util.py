@@ -23,7 +23,7 @@ from gymnasium import spaces
 from sb3_batchirl.version import __version__
 
 FORMAT_NAME = "sb3_batchirl"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: a BatchIRL file describes its feature map (header "feature_map"); 1 is still read
 HEADER_MEMBER = "header.json"
 # Member names become file names inside the zip, so keep them to a plain, path-free alphabet.
 _NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")

@@ -51,7 +51,8 @@ class PatienceStopper:
     def update(self, error: float) -> bool:
         """Record one check; return whether to stop."""
         if error < self.best - self.min_delta:
-            self.best, self.bad_checks = error, 0
+            self.best = error
+            self.bad_checks = 0
         else:
             self.best = min(self.best, error)
             self.bad_checks += 1

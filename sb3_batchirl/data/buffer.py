@@ -105,7 +105,8 @@ class DemonstrationBuffer(ReplayBuffer):
         self.rewards = rew.reshape(n, 1)
         self.dones = ends.astype(np.float32).reshape(n, 1)
         self.timeouts = trunc.astype(np.float32).reshape(n, 1)
-        self.full, self.pos = True, 0
+        self.full = True
+        self.pos = 0
         self.env_id = env_id
         self.expert_return = None if expert_return is None else float(expert_return)
         self.random_return = None if random_return is None else float(random_return)

@@ -6,7 +6,8 @@ the relabelled data -> ``pi_{i+1}``. Nothing ever steps an environment.
 
 With ``checkpoint_path`` set, the run is checkpointed after TRIL and after every iteration, and
 ``learn(resume_from=path)`` on a model built with the same data and arguments continues it bit-identically
-(:mod:`sb3_batchirl.irl.checkpoint`).
+(:mod:`sb3_batchirl.irl.checkpoint`). Everything the run makes lives in one public object, ``model.run_state``
+(:class:`~sb3_batchirl.irl.run_state.BatchIRLRunState`), which checkpoints and model files serialise.
 """
 
 from __future__ import annotations
@@ -26,12 +27,13 @@ from stable_baselines3.common.utils import configure_logger
 from sb3_batchirl.base_class import OfflineLearnMixin, check_discrete_actions, decode_policy_kwargs
 from sb3_batchirl.common.policies import action_probabilities
 from sb3_batchirl.data.buffer import DemonstrationBuffer
-from sb3_batchirl.features import StateActionFeatures
 from sb3_batchirl.irl import checkpoint as ckpt
 from sb3_batchirl.irl.estimators import ESTIMATORS, FEATURES, make_estimator, make_feature_map, resolve_demonstrations
 from sb3_batchirl.irl.feature_expectations import expert_feature_expectations
 from sb3_batchirl.irl.max_margin import MarginSolution, max_margin_weights, projection_step
+from sb3_batchirl.irl.model_file import restore_model_file
 from sb3_batchirl.irl.records import IRLIteration, distance
+from sb3_batchirl.irl.run_state import BatchIRLRunState, RunStateProperties
 from sb3_batchirl.offline_dqn.offline_dqn import OfflineDDQN
 from sb3_batchirl.offline_dqn.policies import DEFAULT_BCQ_THRESHOLD, OfflineQPolicy
 from sb3_batchirl.rewards import LearnedReward
@@ -62,7 +64,7 @@ def _check_choices_and_tolerances(
             raise ValueError(f"{name} must be >= 0, got {value}")
 
 
-class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
+class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
     """Truly batch apprenticeship learning: a reward ``R_w = w . phi(s, a)`` and its policy, from demonstrations only.
 
     Paper: Lee, Srinivasan & Doshi-Velez, "Truly Batch Apprenticeship Learning with Deep Successor Features",
@@ -145,22 +147,24 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         )
         if self.env is not None:
             check_discrete_actions(self.env.action_space, "the env's", "BatchIRL")
-        self.n_trajectories, self.validation_fraction, self.gamma = n_trajectories, validation_fraction, gamma
-        self.n_iterations, self.epsilon, self.delta = n_iterations, epsilon, delta
-        self.accuracy_change_tol, self.weight_method = accuracy_change_tol, weight_method
-        self.estimator, self.features, self.solver_steps = estimator, features, solver_steps
+        self.n_trajectories = n_trajectories
+        self.validation_fraction = validation_fraction
+        self.gamma = gamma
+        self.n_iterations = n_iterations
+        self.epsilon = epsilon
+        self.delta = delta
+        self.accuracy_change_tol = accuracy_change_tol
+        self.weight_method = weight_method
+        self.estimator = estimator
+        self.features = features
+        self.solver_steps = solver_steps
         self.tril_kwargs = dict(tril_kwargs or {})
         self.estimator_kwargs = dict(estimator_kwargs or {})
         self.solver_kwargs = dict(solver_kwargs or {})
         self.buffer = resolve_demonstrations(buffer, self.env, n_trajectories, seed)
         self._adopt_data_spaces(buffer=self.buffer)
         self.n_envs = 1 if self.env is None else self.n_envs
-        self.history: list[IRLIteration] = []
-        self.iterate_states: list[dict[str, th.Tensor]] = []  # solver policy of iteration i at index i - 1
-        self.best_iteration: int | None = None
-        self.tril: TRIL | None = None
-        self.mu_expert: np.ndarray | None = None
-        self._feature_map: StateActionFeatures | None = None
+        self.run_state = BatchIRLRunState()
         self.checkpoint_path = checkpoint_path
         self._writer = ckpt.CheckpointWriter(None, seeded=True)
         if _init_setup_model:
@@ -195,9 +199,9 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
     @property
     def learned_reward(self) -> LearnedReward:
         """``R_w(s, a) = w . phi(s, a)`` of the chosen iterate: a batched numpy callable ``(obs, actions)``."""
-        if self._feature_map is None:
+        if self.feature_map is None:
             raise RuntimeError("BatchIRL has no feature map yet: call learn() first")
-        return LearnedReward(self._feature_map, self.weights, self.observation_space, device=self.device)
+        return LearnedReward(self.feature_map, self.weights, self.observation_space, device=self.device)
 
     def iterate_policy(self, iteration: int) -> BasePolicy:
         """The policy of one IRL iteration (0 is TRIL's ``pi_0``), usable with ``evaluate_policy``."""
@@ -247,18 +251,21 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         resume = None if resume_from is None else ckpt.read_checkpoint(resume_from)
         budget = self.n_iterations if total_timesteps is None else int(total_timesteps)
         if resume is not None:
-            budget, reset_num_timesteps = resume.check_budget(total_timesteps), True
+            budget = resume.check_budget(total_timesteps)
+            reset_num_timesteps = True
         target = checkpoint_path or self.checkpoint_path or (resume.path if resume is not None else None)
         self._writer = ckpt.CheckpointWriter(target, seeded=self.seed is not None)
         custom_logger = self._custom_logger
         if not custom_logger:  # verbose 1 prints one line per iteration; SB3's log tables from verbose 2
             quiet_tables = max(self.verbose - 1, 0)  # SB3 treats any verbose other than 0 as stdout
             self.set_logger(configure_logger(quiet_tables, self.tensorboard_log, tb_log_name, reset_num_timesteps))
-        self._run_budget = budget
+        self.run_state.budget = budget
         total = resume.header["total_timesteps"] if resume is not None else budget
         total_timesteps, cb = self._setup_offline_learn(total, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        self.run_state.total_timesteps = total_timesteps
         if resume is not None:
-            self.num_timesteps = self._num_timesteps_at_start = int(resume.header["num_timesteps"])
+            self.num_timesteps = int(resume.header["num_timesteps"])
+            self._num_timesteps_at_start = self.num_timesteps
         self._custom_logger = custom_logger
         cb.on_training_start(locals(), globals())
         try:
@@ -271,26 +278,30 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
     def _run(self, total: int, callback: Any, log_interval: int, resume: ckpt.Checkpoint | None) -> None:
         assert self.buffer is not None  # learn() checked
         train, val = self.buffer.split((1 - self.validation_fraction, self.validation_fraction), seed=self.seed)
-        self._train, self._val, self._fingerprint = train, val, ckpt.data_fingerprint(train, val)
+        run = self.run_state
+        run.train = train
+        run.val = val
+        run.fingerprint = ckpt.data_fingerprint(train, val)
+        run.config = self._run_config()
         if resume is not None:
             resume.check_model(self)
             resume.restore_run(self)
         if self.tril is None:  # Step 0: the TRIL warm start gives pi_0 and phi
             with ckpt.guard(0, "TRIL", self._writer):
-                self.tril = TRIL(train, val, seed=self.seed, device=self.device, **self.tril_kwargs).learn()
+                run.tril = TRIL(train, val, seed=self.seed, device=self.device, **self.tril_kwargs).learn()
             self._writer.write(self, "tril")
         if resume is not None and resume.stage == "tril":
             resume.restore_components(self)  # the global RNGs as they were right after TRIL
-        fm = self._feature_map or make_feature_map(self.features, self.tril, train, self.observation_space, self.seed)
+        fm = run.feature_map or make_feature_map(self.features, self.tril, train, self.observation_space, self.seed)
         # Step 1: mu_E, discounted per trajectory from its own start
-        self.mu_expert = expert_feature_expectations(train, fm, self.gamma)
-        if not np.all(np.isfinite(self.mu_expert)):
+        run.mu_expert = expert_feature_expectations(train, fm, self.gamma)
+        if not np.all(np.isfinite(run.mu_expert)):
             raise FloatingPointError(f"BatchIRL iteration 0, feature map: mu_E is NaN/inf{self._writer.note()}")
-        self._estimator = make_estimator(
+        run.estimator = make_estimator(
             self.estimator, train, val, fm, self.gamma, self.seed, self.device, self.estimator_kwargs, self.tril
         )
         policy_class: Any = self.policy_class  # an OfflineQPolicy class: _setup_model built one
-        self._solver = OfflineDDQN(
+        run.solver = OfflineDDQN(
             policy_class,
             train,
             gamma=self.gamma,
@@ -299,7 +310,7 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
             policy_kwargs=self.policy_kwargs,
             **self.solver_kwargs,
         )
-        self._feature_map = fm
+        run.feature_map = fm
         if resume is not None and resume.stage == "iteration":
             resume.restore_components(self)  # estimator, solver and RNGs as they were after the last iteration
         stopped = resume is not None and resume.finished
@@ -321,13 +332,14 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         began = time.perf_counter()
         with ckpt.guard(i, "QP", self._writer):
             solution = self._weights()  # Step 2: the max-margin QP over every earlier policy
-        assert self._feature_map is not None  # set by _run before the first iteration
-        reward = LearnedReward(self._feature_map, solution.w, self.observation_space, device=self.device)
-        self._solver.reward_fn = reward  # Step 3: solve the MDP for R = w . phi, warm-started from pi_{i-1}
+        solver = self.run_state.solver
+        assert self.feature_map is not None and solver is not None  # set by _run before the first iteration
+        reward = LearnedReward(self.feature_map, solution.w, self.observation_space, device=self.device)
+        solver.reward_fn = reward  # Step 3: solve the MDP for R = w . phi, warm-started from pi_{i-1}
         with ckpt.guard(i, "OfflineDDQN", self._writer):
-            self._solver.learn(self.solver_steps, reset_num_timesteps=False, log_interval=0)
-        self.iterate_states.append({k: v.detach().clone() for k, v in self._solver.policy.state_dict().items()})
-        row = self._evaluate_policy(i, self._solver, began)
+            solver.learn(self.solver_steps, reset_num_timesteps=False, log_interval=0)
+        self.iterate_states.append({k: v.detach().clone() for k, v in solver.policy.state_dict().items()})
+        row = self._evaluate_policy(i, solver, began)
         return IRLIteration(
             **{
                 **row.to_dict(),
@@ -357,24 +369,26 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         return solution
 
     def _evaluate_policy(self, i: int, policy: Any, began: float) -> IRLIteration:
+        estimator, val = self.run_state.estimator, self.run_state.val
+        assert estimator is not None and val is not None and self.mu_expert is not None  # set by _run
         with ckpt.guard(i, _ESTIMATOR_NAMES.get(self.estimator, self.estimator), self._writer):
-            result = self._estimator.evaluate(policy, warm_start=True)
+            result = estimator.evaluate(policy, warm_start=True)
             mu = np.asarray(result.mu, dtype=np.float64)
-            td_error = float(getattr(result, "val_td_error", 0.0))  # NaN once the DSFN loss has diverged
-            if not (np.all(np.isfinite(mu)) and np.isfinite(td_error)):
+            td_error = result.val_td_error  # NaN once the DSFN loss has diverged; None for LSTD-mu
+            if not (np.all(np.isfinite(mu)) and np.isfinite(0.0 if td_error is None else td_error)):
                 raise FloatingPointError(f"the {self.estimator} estimate of mu is NaN/inf (TD error {td_error})")
-        assert self.mu_expert is not None
-        flat = self._val.flat()
-        probs = action_probabilities(policy, flat["observations"], self._val.n_actions)
+        flat = val.flat()
+        probs = action_probabilities(policy, flat["observations"], val.n_actions)
         accuracy = float(np.mean(probs.argmax(axis=1) == flat["actions"]))
-        extra = {k: float(getattr(result, k)) for k in ("val_td_error", "off_support_mass") if hasattr(result, k)}
+        extra = {} if td_error is None else {"val_td_error": float(td_error)}
+        extra["off_support_mass"] = float(result.off_support_mass)
         return IRLIteration(
             iteration=i,
             policy="TRIL" if i == 0 else "OfflineDDQN",
             mu=mu.tolist(),
             distance=distance(self.mu_expert, mu),
             val_accuracy=accuracy,
-            estimator_steps=int(getattr(result, "n_steps", 0)),
+            estimator_steps=int(result.n_steps),
             seconds=time.perf_counter() - began,
             extra=extra,
         )
@@ -410,11 +424,22 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         if not candidates:
             return
         best = max(candidates, key=lambda row: (row.val_accuracy, -row.iteration))
-        self.best_iteration = best.iteration
+        self.run_state.best_iteration = best.iteration
         self.policy.load_state_dict(self.iterate_states[best.iteration - 1])
         self.policy.set_training_mode(False)
 
     # ----- files ----------------------------------------------------------------------------------
+    def _run_config(self) -> dict[str, Any]:
+        """What a model resuming this run from a checkpoint must match."""
+        return ckpt.run_config(
+            self._hyperparameters(),
+            self._policy_name(),
+            self.policy_kwargs,
+            self.device,
+            self.observation_space,
+            self.action_space,
+        )
+
     def _hyperparameters(self) -> dict[str, Any]:
         names = (
             "n_trajectories",
@@ -444,6 +469,7 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
             "best_iteration": self.best_iteration,
             "mu_expert": None if self.mu_expert is None else self.mu_expert.tolist(),
             "tril": tril_header,
+            "feature_map": None if self.feature_map is None else self.feature_map.config(),
             "env_id": None if self.buffer is None else self.buffer.env_id,
         }
 
@@ -451,11 +477,11 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         tensors: dict[str, Any] = {f"iterate_{i + 1}": state for i, state in enumerate(self.iterate_states)}
         if self.tril is not None:
             tensors["tril"] = self.tril.archive_parts()[1]
-        if self._feature_map is not None:
-            tensors["feature_map"] = {k: v.detach().cpu() for k, v in self._feature_map.state_dict().items()}
+        if self.feature_map is not None:
+            tensors["feature_map"] = {k: v.detach().cpu() for k, v in self.feature_map.state_dict().items()}
         return tensors
 
     def _restore_state(self, header: dict[str, Any], tensors: dict[str, Any], path: Any) -> None:
         with ckpt.bad_file_errors(str(path), "inconsistent BatchIRL file"):  # crafted JSON: a bad file, not a crash
             super()._restore_state(header, tensors, path)
-            ckpt.restore_model_file(self, header, tensors, str(path))
+            restore_model_file(self, header, tensors, str(path))

@@ -5,13 +5,14 @@ unpickled) of kind ``"BatchIRLCheckpoint"``. ``BatchIRL`` replaces it atomically
 the TRIL warm start and after every IRL iteration, so a run killed at any moment, ``kill -9`` included, leaves the
 last complete checkpoint and loses at most the step in progress.
 
-Everything the rest of the run reads is in it: the TRIL network, the history and the solver policy of every
-iterate, ``mu_E``, DSFN's online and target networks, optimizer and minibatch generator, the MDP solver's
-policy, optimizer, generator and step counters, BatchIRL's own counters and budget, and the global torch, numpy
-and Python RNG states. Resuming therefore gives bit-identical weights and history (timing fields aside) to the
-run that was never interrupted. The demonstrations and the configuration are *not* stored: the resuming model
-is built from the same ones, and a fingerprint of the train/validation split plus the configuration are checked,
-raising :class:`CheckpointMismatchError` on any difference.
+It holds the model's :class:`~sb3_batchirl.irl.run_state.BatchIRLRunState` (``model.run_state``) as far as the
+rest of the run reads it: the TRIL network, the history and the solver policy of every iterate, ``mu_E``, the
+estimator's training state (DSFN's online and target networks, optimizer and minibatch generator; nothing for
+LSTD-mu), the MDP solver's policy, optimizer, generator and step counters, the budget and counters, and the
+global torch, numpy and Python RNG states. Resuming therefore gives bit-identical weights and history (timing
+fields aside) to the run that was never interrupted. The demonstrations and the configuration are *not* stored:
+the resuming model is built from the same ones, and a fingerprint of the train/validation split plus the
+configuration are checked, raising :class:`CheckpointMismatchError` on any difference.
 """
 
 from __future__ import annotations
@@ -30,11 +31,11 @@ from typing import TYPE_CHECKING, Any, TypeGuard
 
 import numpy as np
 import torch as th
+from gymnasium import spaces
 
 from sb3_batchirl.base_class import encode_policy_kwargs
 from sb3_batchirl.common.save_util import ModelFileError, load_archive, save_archive, space_to_dict
 from sb3_batchirl.data.buffer import DemonstrationBuffer
-from sb3_batchirl.irl.estimators import rebuild_feature_map
 from sb3_batchirl.irl.records import IRLIteration
 from sb3_batchirl.tril.tril import TRIL
 
@@ -89,20 +90,35 @@ def _plain(value: Any) -> Any:
     return repr(value)  # an object without a stable description never matches: refused rather than guessed
 
 
-def run_config(model: BatchIRL) -> dict[str, Any]:
-    """What must be equal between the interrupted and the resuming model (as JSON data)."""
-    hyper = {k: v for k, v in model._hyperparameters().items() if k not in _UNCHECKED}
+def run_config(
+    hyperparameters: dict[str, Any],
+    policy: str,
+    policy_kwargs: dict[str, Any] | None,
+    device: th.device,
+    observation_space: spaces.Space,
+    action_space: spaces.Space,
+) -> dict[str, Any]:
+    """What must be equal between the interrupted and the resuming model (as JSON data).
+
+    :param hyperparameters: the model's constructor arguments (the ones that cannot change the result are left out)
+    :param policy: the policy's name
+    :param policy_kwargs: the policy's keyword arguments
+    :param device: the model's device (only its type counts)
+    :param observation_space: the model's observation space
+    :param action_space: the model's action space
+    """
+    hyper = {k: v for k, v in hyperparameters.items() if k not in _UNCHECKED}
     try:
-        policy_kwargs: Any = encode_policy_kwargs(model.policy_kwargs)
+        encoded: Any = encode_policy_kwargs(policy_kwargs)
     except (TypeError, ValueError):
-        policy_kwargs = model.policy_kwargs
+        encoded = policy_kwargs
     config = {
         **hyper,
-        "policy": model._policy_name(),
-        "policy_kwargs": policy_kwargs,
-        "device": model.device.type,
-        "observation_space": space_to_dict(model.observation_space),
-        "action_space": space_to_dict(model.action_space),
+        "policy": policy,
+        "policy_kwargs": encoded,
+        "device": device.type,
+        "observation_space": space_to_dict(observation_space),
+        "action_space": space_to_dict(action_space),
     }
     return json.loads(json.dumps(_plain(config)))  # the form it has after a round trip through the header
 
@@ -130,36 +146,38 @@ def _set_rng_state(header: dict[str, Any], tensors: dict[str, Any]) -> None:
 def write_checkpoint(model: BatchIRL, path: str | os.PathLike[str], stage: str, stopped: bool = False) -> None:
     """Atomically replace ``path`` with the state of ``model``'s run.
 
-    :param model: a BatchIRL inside ``learn``
+    :param model: a BatchIRL inside (or after) ``learn``: its ``run_state`` and ``num_timesteps`` are written
     :param path: the checkpoint file (".zip" is added when it has no suffix)
     :param stage: ``"tril"`` right after the warm start, ``"iteration"`` after a recorded iteration
     :param stopped: a stopping rule or callback ended the loop after this iteration
     """
-    assert model.tril is not None and stage in STAGES
-    tril_header, tril_tensors = model.tril.archive_parts()
+    run = model.run_state
+    assert run.tril is not None and run.budget is not None and run.total_timesteps is not None and stage in STAGES
+    tril_header, tril_tensors = run.tril.archive_parts()
     rng_header, rng_tensors = _rng_state()
     header = {
         "kind": CHECKPOINT_KIND,
         "checkpoint_version": CHECKPOINT_VERSION,
         "stage": stage,
         "stopped": bool(stopped),
-        "config": run_config(model),
-        "fingerprint": model._fingerprint,
-        "budget": model._run_budget,
-        "total_timesteps": int(model._total_timesteps),
+        "config": run.config,
+        "fingerprint": run.fingerprint,
+        "budget": int(run.budget),
+        "total_timesteps": int(run.total_timesteps),
         "num_timesteps": int(model.num_timesteps),
-        "history": [row.to_dict() for row in model.history],
+        "history": [row.to_dict() for row in run.history],
         "tril": tril_header,
         "rng": rng_header,
     }
     tensors: dict[str, Any] = {"tril": tril_tensors, "rng": rng_tensors}
-    tensors.update({f"iterate_{i + 1}": state for i, state in enumerate(model.iterate_states)})
+    tensors.update({f"iterate_{i + 1}": state for i, state in enumerate(run.iterate_states)})
     if stage == "iteration":
-        assert model.mu_expert is not None
-        tensors["mu_expert"] = {"mu": th.from_numpy(np.array(model.mu_expert))}
-        tensors["solver"] = model._solver.training_state()
-        if hasattr(model._estimator, "training_state"):  # LSTD-mu is closed form: nothing carries over
-            tensors["estimator"] = model._estimator.training_state()
+        assert run.mu_expert is not None and run.solver is not None and run.estimator is not None
+        tensors["mu_expert"] = {"mu": th.from_numpy(np.array(run.mu_expert))}
+        tensors["solver"] = run.solver.training_state()
+        estimator_state = run.estimator.training_state()
+        if estimator_state:  # LSTD-mu is closed form: nothing carries over, and no entry is written
+            tensors["estimator"] = estimator_state
     save_archive(path, header, tensors)
 
 
@@ -175,31 +193,6 @@ def bad_file_errors(source: str, problem: str) -> Iterator[None]:
         raise
     except (KeyError, TypeError, ValueError, RuntimeError, OverflowError, IndexError, AttributeError) as err:
         raise ModelFileError(f"{source}: {problem} ({type(err).__name__}: {err})") from err
-
-
-def restore_model_file(model: BatchIRL, header: dict[str, Any], tensors: dict[str, Any], source: str) -> None:
-    """Put what ``BatchIRL.save`` adds to a model file back into ``model``, checked; wrap in :func:`bad_file_errors`."""
-    model.history = parse_history(header["history"])
-    best = header["best_iteration"]
-    if best is not None and not (_is_int(best) and 1 <= best < len(model.history)):
-        raise ValueError(f"best_iteration {best!r} is not an IRL iteration of the history")
-    model.best_iteration = best
-    model.mu_expert = None if header["mu_expert"] is None else np.asarray(header["mu_expert"], dtype=np.float64)
-    model.iterate_states = [tensors[f"iterate_{i}"] for i in range(1, len(model.history))]
-    if header["tril"] is not None:
-        model.tril = TRIL.from_archive_parts(header["tril"], tensors["tril"], model.device, source)
-    if "feature_map" in tensors:
-        if model.features == "tril" and model.tril is None:
-            raise ValueError("the file has a TRIL feature map but no TRIL model")
-        model._feature_map = rebuild_feature_map(
-            model.features,
-            model.tril,
-            header.get("env_id"),
-            model.observation_space,
-            model.action_space,
-            model.seed,
-            tensors["feature_map"],
-        )
 
 
 class CheckpointWriter:
@@ -225,7 +218,7 @@ class CheckpointWriter:
         if self.path is None:
             return
         write_checkpoint(model, self.path, stage, stopped)
-        self.last = "the TRIL warm start" if stage == "tril" else f"iteration {len(model.history) - 1}"
+        self.last = "the TRIL warm start" if stage == "tril" else f"iteration {len(model.run_state.history) - 1}"
 
     def note(self) -> str:
         """Where the last good checkpoint is, for an error message ("" when none is written)."""
@@ -355,39 +348,41 @@ class Checkpoint:
 
     def check_model(self, model: BatchIRL) -> None:
         """Refuse a resuming model whose configuration, device or train/validation data differ."""
-        saved, current = self.header["config"], run_config(model)
+        saved = self.header["config"]
+        current = model.run_state.config or {}
         diff = sorted(k for k in set(saved) | set(current) if saved.get(k) != current.get(k))
         if diff:
             details = "; ".join(f"{k}: checkpoint {saved.get(k)!r}, model {current.get(k)!r}" for k in diff[:5])
             raise CheckpointMismatchError(f"{self.path}: written with another configuration ({details})")
-        if self.header["fingerprint"] != model._fingerprint:
+        if self.header["fingerprint"] != model.run_state.fingerprint:
             raise CheckpointMismatchError(
                 f"{self.path}: written for other demonstrations or another train/validation split; build the model "
                 "from the same buffer, n_trajectories and seed (an unseeded run draws a new split and cannot resume)"
             )
 
     def restore_run(self, model: BatchIRL) -> None:
-        """Put the run-level state into ``model``: TRIL, history, iterates and counters."""
+        """Put the run-level state into ``model.run_state``: TRIL, history and iterates."""
+        run = model.run_state
         with bad_file_errors(self.path, "its state does not fit this model"):
-            model.tril = TRIL.from_archive_parts(self.header["tril"], self.tensors["tril"], model.device, self.path)
-            model.history = list(self.history)
-            model.iterate_states = [self.tensors[f"iterate_{i}"] for i in range(1, len(model.history))]
-            model.best_iteration, model._feature_map, model.mu_expert = None, None, None
-            model.num_timesteps = self.header["num_timesteps"]
+            run.tril = TRIL.from_archive_parts(self.header["tril"], self.tensors["tril"], model.device, self.path)
+            run.history = list(self.history)
+            run.iterate_states = [self.tensors[f"iterate_{i}"] for i in range(1, len(run.history))]
+            run.forget_run()
 
     def restore_components(self, model: BatchIRL) -> None:
         """After ``model`` rebuilt its estimator and solver: their state, ``mu_E``, then the global RNGs."""
+        run = model.run_state
         with bad_file_errors(self.path, "its state does not fit this model"):
             if self.stage == "iteration":
+                assert run.solver is not None and run.estimator is not None  # rebuilt by the model first
                 mu_expert = self.tensors["mu_expert"]["mu"].numpy()
                 if mu_expert.shape != (len(self.history[0].mu),):
                     raise ValueError(
                         f"mu_expert has shape {mu_expert.shape}, the history's mu {len(self.history[0].mu)}"
                     )
-                model.mu_expert = mu_expert
-                model._solver.load_training_state(self.tensors["solver"])
-                if "estimator" in self.tensors:
-                    model._estimator.load_training_state(self.tensors["estimator"])
+                run.mu_expert = mu_expert
+                run.solver.load_training_state(self.tensors["solver"])
+                run.estimator.load_training_state(self.tensors.get("estimator", {}))
             _set_rng_state(self.header["rng"], self.tensors["rng"])
 
 

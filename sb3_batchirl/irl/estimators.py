@@ -9,9 +9,10 @@ import torch as th
 from gymnasium import spaces
 
 from sb3_batchirl.common.activations import resolve_activation
+from sb3_batchirl.common.type_aliases import Estimator
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.data.bundled import load_demonstrations
-from sb3_batchirl.features import StateActionFeatures
+from sb3_batchirl.features import StateActionFeatures, handmade_feature_map
 
 ESTIMATORS = ("dsfn", "lstd_mu")
 FEATURES = ("tril", "handmade")
@@ -51,56 +52,24 @@ def _env_id(env: Any) -> str | None:
 def make_feature_map(
     kind: str, tril: Any, buffer: DemonstrationBuffer | None, observation_space: spaces.Space, seed: int | None
 ) -> StateActionFeatures:
-    """``phi(s, a)``: TRIL's learned features (the paper), or the paper's hand-made baseline features."""
+    """``phi(s, a)``: TRIL's learned features (the paper), or the paper's hand-made baseline features.
+
+    The hand-made basis of the demonstrations' env id comes from :data:`sb3_batchirl.features.HANDMADE_BASES`; the
+    map records its own kind (:meth:`~sb3_batchirl.features.StateActionFeatures.config`), so a saved model is
+    rebuilt without it.
+    """
     if kind == "tril":
         return tril.feature_map()
     if kind == "handmade":
-        from sb3_batchirl.features import handmade_feature_map
-
         if buffer is None or buffer.env_id is None:
             raise ValueError("hand-made features need demonstrations that name their env id")
         return handmade_feature_map(buffer.env_id, buffer, seed=seed or 0)
     raise ValueError(f"features must be one of {FEATURES}, got {kind!r}")
 
 
-def rebuild_feature_map(
-    kind: str,
-    tril: Any,
-    env_id: str | None,
-    observation_space: spaces.Space,
-    action_space: spaces.Space,
-    seed: int | None,
-    state: dict[str, th.Tensor],
-) -> StateActionFeatures:
-    """The feature map of a saved model: the same module skeleton, then its saved tensors (no data needed)."""
-    if kind == "tril":
-        fm = tril.feature_map()
-    elif kind == "handmade":
-        from sb3_batchirl.features import (
-            GaussianKernelStateFeatures,
-            ProductStateActionFeatures,
-            RandomFourierStateFeatures,
-            handmade_feature_map,
-        )
-
-        n_actions = int(action_space.n)  # type: ignore[attr-defined]
-        if env_id is not None and env_id.startswith("MountainCar"):
-            fm = handmade_feature_map(env_id, n_actions=n_actions)
-        else:
-            dim = int(state["state_features.mean"].numel())
-            basis: RandomFourierStateFeatures | GaussianKernelStateFeatures = RandomFourierStateFeatures(
-                th.zeros(dim), th.ones(dim), seed=seed or 0
-            )
-            fm = ProductStateActionFeatures(basis, basis.n_features, n_actions, basis.norm_bound)
-    else:
-        raise ValueError(f"features must be one of {FEATURES}, got {kind!r}")
-    fm.load_state_dict(state)
-    return fm
-
-
 #: DSFN options BatchIRL adds for expert-only data unless given: the one-deviation prior for unseen actions. On
 #: BatchIRL's iterates (3 tasks x 5 seeds, 10 trajectories) it cut the worst error against Monte Carlo from 42-50%
-#: to 15-27% and raised MountainCar's score (``python -m sb3_batchirl.benchmarks.quality``).
+#: to 15-27% and raised MountainCar's score (``python -m benchmarks.quality``).
 EXPERT_DATA_DSFN: dict[str, Any] = {"support_weight": 1.0}
 
 
@@ -114,8 +83,8 @@ def make_estimator(
     device: th.device,
     kwargs: dict[str, Any],
     tril: Any = None,
-) -> Any:
-    """An off-policy feature-expectation estimator with ``evaluate(policy, warm_start) -> result.mu``.
+) -> Estimator:
+    """The off-policy feature-expectation :class:`~sb3_batchirl.common.type_aliases.Estimator` named ``kind``.
 
     :param tril: the run's fitted :class:`~sb3_batchirl.tril.TRIL`, for ``transition_model="tril"``
     """

@@ -14,7 +14,6 @@ from __future__ import annotations
 import math
 import os
 import warnings
-from collections.abc import Callable
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -36,12 +35,12 @@ from sb3_batchirl.base_class import (
     relabel_rewards,
 )
 from sb3_batchirl.common.training import PatienceStopper, clip_grad_norm, torch_cpu_threads
+from sb3_batchirl.common.type_aliases import RewardFn
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.offline_dqn.losses import DoubleDQNLoss
 from sb3_batchirl.offline_dqn.policies import DEFAULT_BCQ_THRESHOLD, OfflineQPolicy, raw_obs_to_flat
 
 SelfOfflineDDQN = TypeVar("SelfOfflineDDQN", bound="OfflineDDQN")
-RewardFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 BEHAVIOURS = ("bcq", "cql", "none")
 #: The default BCQ behaviour fit: at least this many minibatches...
 MIN_BEHAVIOUR_STEPS = 3000
@@ -162,10 +161,15 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
             device=device,
             _init_setup_model=False,
         )
-        self.reward_fn, self.behaviour = reward_fn, behaviour
-        self.bcq_threshold, self.cql_alpha, self.behaviour_steps = bcq_threshold, cql_alpha, behaviour_steps
+        self.reward_fn = reward_fn
+        self.behaviour = behaviour
+        self.bcq_threshold = bcq_threshold
+        self.cql_alpha = cql_alpha
+        self.behaviour_steps = behaviour_steps
         self.behaviour_loss = float("nan")  # final cross-entropy of the BCQ behaviour fit
-        self.validation_interval, self.patience, self.min_delta = validation_interval, patience, min_delta
+        self.validation_interval = validation_interval
+        self.patience = patience
+        self.min_delta = min_delta
         self._stopper = PatienceStopper(patience, min_delta)
         self.cpu_threads = cpu_threads
         self.n_envs = 1 if env is None else self.n_envs
@@ -203,6 +207,12 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
         self._data = (th.cat(columns, dim=1).contiguous(), t.actions)
         return self._data
 
+    def packed_data(self) -> tuple[th.Tensor, th.Tensor]:
+        """The training data as the update reads them, on the device: (N, 2 obs_dim + 2 [+ A]) float rows
+        ``[s, s', r, terminal, BCQ mask of s']`` and (N,) actions. Made on first use (``learn`` or ``train``), which
+        relabels the rewards and, with ``behaviour="bcq"``, fits the behaviour network."""
+        return self._data if self._data is not None else self._prepare_data()
+
     def _next_state_mask(self, obs: th.Tensor, actions: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
         """(N, A) BCQ mask of every next state, from the behaviour network (fitted first if it is not yet)."""
         with torch_cpu_threads(self.cpu_threads, self.device):
@@ -232,7 +242,8 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
         self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **kwargs)  # type: ignore[assignment]
         self.policy = self.policy.to(self.device)
         self._create_aliases()
-        self.batch_norm_stats, self.batch_norm_stats_target = [], []
+        self.batch_norm_stats = []
+        self.batch_norm_stats_target = []
         self.exploration_schedule = LinearSchedule(0.0, 0.0, 1.0)
         self.exploration_rate = 0.0
         self._online_params: list[th.Tensor] = list(self.q_net.parameters())
@@ -261,7 +272,8 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
         cql_alpha = self.cql_alpha if self.behaviour == "cql" else 0.0
         loss_fn = DoubleDQNLoss(self.policy.obs_dim, self.gamma, self.policy.behaviour_net is not None, cql_alpha)
         stats = th.empty((gradient_steps, 4), device=self.device)
-        done, self._stop_requested = 0, False
+        done = 0
+        self._stop_requested = False
         while done < gradient_steps and not self._stop_requested:
             steps = min(steps, gradient_steps - done)
             idx = th.randint(len(all_actions), (steps, batch_size), generator=self._generator, device=self.device)
@@ -325,13 +337,15 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
         # reduction split over more threads rounds differently, and a resumed run must match bit for bit.
         with torch_cpu_threads(self.cpu_threads, self.device):
             self._prepare_data()
-        self._val_data, self._stopper = None, PatienceStopper(self.patience, self.min_delta)
+        self._val_data = None
+        self._stopper = PatienceStopper(self.patience, self.min_delta)
         # Rebinding total_timesteps matters: callbacks (the progress bar) read it from locals().
         total_timesteps, cb = self._setup_offline_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
         cb.on_training_start(locals(), globals())
-        self._train_callback, self._stop_requested = cb, False
+        self._train_callback = cb
+        self._stop_requested = False
         try:
             with torch_cpu_threads(self.cpu_threads, self.device):
                 self._learn_loop(total_timesteps, log_interval)
@@ -482,7 +496,8 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
         self.policy.load_state_dict(state["policy"])
         self.policy.optimizer.load_state_dict(state["optimizer"])
         self._restore_extra_state(state)
-        self.num_timesteps, self._n_updates = int(state["num_timesteps"]), int(state["n_updates"])
+        self.num_timesteps = int(state["num_timesteps"])
+        self._n_updates = int(state["n_updates"])
         self._current_progress_remaining = float(state["progress_remaining"])
 
     def _excluded_save_params(self) -> list[str]:

@@ -23,8 +23,9 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.type_aliases import PyTorchObs
 from torch import nn
 
-from sb3_batchirl.common.activations import resolve_activation
+from sb3_batchirl.common.activations import ACTIVATIONS, resolve_activation
 from sb3_batchirl.common.preprocessing import flat_obs_dim, flatten_obs
+from sb3_batchirl.features import SavedStateFeatures, register_state_features
 
 #: Activations whose outputs lie in [-1, 1], so ``||phi(s)||_2 <= sqrt(features_dim)``.
 BOUNDED_ACTIVATIONS = (nn.Tanh, nn.Hardtanh, nn.Softsign, nn.Sigmoid)
@@ -67,14 +68,19 @@ class ObservationNormalizer(nn.Module):
         return (x - self.mean) / self.std
 
 
-class StateEncoder(nn.Module):
+@register_state_features
+class StateEncoder(SavedStateFeatures):
     """Normaliser, hidden layers and feature layer: flattened observation (B, obs_dim) -> ``phi(s)`` (B, d).
+
+    The state basis of TRIL's feature map: saved by kind ``"tril_encoder"`` (see :meth:`config`).
 
     :param obs_dim: width of a flattened, preprocessed observation
     :param hidden_sizes: widths of the hidden layers before the feature layer
     :param features_dim: width ``d`` of ``phi(s)``
-    :param activation: activation name (see :func:`sb3_batchirl.cli.zoo.resolve_activation`) or class
+    :param activation: activation name (see :func:`sb3_batchirl.common.activations.resolve_activation`) or class
     """
+
+    kind = "tril_encoder"
 
     def __init__(
         self,
@@ -94,14 +100,46 @@ class StateEncoder(nn.Module):
             layers += [nn.Linear(n_in, n_out), act()]
         self.mlp = nn.Sequential(*layers)
         self.features_dim = features_dim
+        self.n_features = features_dim
+        self.obs_dim = obs_dim
+        self.hidden_sizes = [int(h) for h in hidden_sizes]
+        self.activation = activation
+        # ``sqrt(features_dim)`` if the feature layer's activation is bounded by 1 (tanh), else None (unbounded)
+        self.norm_bound = math.sqrt(features_dim) if isinstance(self.mlp[-1], BOUNDED_ACTIVATIONS) else None
+
+    def config(self) -> dict[str, Any]:
+        """``obs_dim``, ``hidden_sizes``, ``features_dim`` and the activation's name.
+
+        :raises TypeError: for an activation class outside :data:`~sb3_batchirl.common.activations.ACTIVATIONS`
+        """
+        names = {cls: name for name, cls in ACTIVATIONS.items()}
+        name = self.activation if isinstance(self.activation, str) else names.get(self.activation)
+        if name is None:
+            raise TypeError(f"activation {self.activation!r} has no name in ACTIVATIONS, so it cannot be saved")
+        return {
+            "obs_dim": self.obs_dim,
+            "hidden_sizes": self.hidden_sizes,
+            "features_dim": self.features_dim,
+            "activation": name,
+        }
+
+    @classmethod
+    def state_shapes(cls, config: dict[str, Any]) -> dict[str, tuple[int, ...]]:
+        """The normaliser's ``mean`` and ``std`` (obs_dim,), and a weight and bias per linear layer."""
+        sizes = [int(config["obs_dim"]), *(int(h) for h in config["hidden_sizes"]), int(config["features_dim"])]
+        shapes: dict[str, tuple[int, ...]] = {"normalizer.mean": (sizes[0],), "normalizer.std": (sizes[0],)}
+        for i, (n_in, n_out) in enumerate(itertools.pairwise(sizes)):  # Linear, activation, Linear, ...
+            shapes[f"mlp.{2 * i}.weight"] = (n_out, n_in)
+            shapes[f"mlp.{2 * i}.bias"] = (n_out,)
+        return shapes
+
+    @classmethod
+    def from_config(cls, config: dict[str, Any]) -> StateEncoder:
+        """An encoder of :meth:`config`'s widths and activation (its saved weights then load)."""
+        return cls(config["obs_dim"], config["hidden_sizes"], config["features_dim"], str(config["activation"]))
 
     def forward(self, observations: th.Tensor) -> th.Tensor:
         return self.mlp(self.normalizer(observations))
-
-    @property
-    def norm_bound(self) -> float | None:
-        """``sqrt(features_dim)`` if the feature layer's activation is bounded by 1 (tanh), else None."""
-        return math.sqrt(self.features_dim) if isinstance(self.mlp[-1], BOUNDED_ACTIVATIONS) else None
 
     def frozen_copy(self) -> StateEncoder:
         """An independent copy in eval mode with ``requires_grad=False``, for fixed IRL features."""
@@ -131,8 +169,10 @@ class TRILNetwork(nn.Module):
         super().__init__()
         if n_actions < 1 or transition_hidden < 1:
             raise ValueError(f"n_actions and transition_hidden must be >= 1, got {n_actions}, {transition_hidden}")
-        self.obs_dim, self.n_actions = obs_dim, n_actions
-        self.hidden_sizes, self.activation = [int(h) for h in hidden_sizes], activation
+        self.obs_dim = obs_dim
+        self.n_actions = n_actions
+        self.hidden_sizes = [int(h) for h in hidden_sizes]
+        self.activation = activation
         self.encoder = StateEncoder(obs_dim, hidden_sizes, features_dim, activation)
         self.action_head = nn.Linear(features_dim, n_actions)
         self.transition_net = nn.Sequential(

@@ -140,8 +140,10 @@ class TRIL:
     def _build(self, observation_space: spaces.Space, action_space: spaces.Space) -> None:
         if not isinstance(action_space, spaces.Discrete):
             raise ValueError(f"TRIL needs a Discrete action space, got {action_space!r}")
-        self.observation_space, self.action_space = observation_space, action_space
-        self.n_actions, self._action_start = int(action_space.n), int(action_space.start)
+        self.observation_space = observation_space
+        self.action_space = action_space
+        self.n_actions = int(action_space.n)
+        self._action_start = int(action_space.start)
         seeded = th.random.fork_rng(devices=[]) if self.seed is not None else contextlib.nullcontext()
         with seeded:  # a local seed: identical initial weights without resetting the caller's global RNG
             if self.seed is not None:
@@ -151,7 +153,9 @@ class TRIL:
         self.policy = TRILPolicy(observation_space, action_space, self.network)
         self.optimizer = _adam(self.network, self.learning_rate, self.adam_eps)
         self.history: list[dict[str, Any]] = []
-        self.num_steps, self.best_step, self.stopped_early = 0, 0, False
+        self.num_steps = 0
+        self.best_step = 0
+        self.stopped_early = False
 
     def _network_kwargs(self) -> dict[str, Any]:
         keys = ("hidden_sizes", "features_dim", "activation", "transition_hidden")
@@ -208,7 +212,8 @@ class TRIL:
             val_loss = self._record(losses[:k], val)["val_loss"]
             k = 0
             if val_loss < best_loss:
-                best_loss, self.best_step = val_loss, self.num_steps
+                best_loss = val_loss
+                self.best_step = self.num_steps
                 best_state = {key: v.detach().clone() for key, v in self.network.state_dict().items()}
             if val_loss < ref_loss * (1.0 - self.tol):
                 ref_loss, bad_evals = val_loss, 0
@@ -335,12 +340,15 @@ class TRIL:
             self._set_hyperparams({**header["hyperparams"], "device": str(device)})
             self._build(space_from_dict(header["observation_space"]), space_from_dict(header["action_space"]))
             self.network.load_state_dict(tensors["network"])
-            self.num_steps, self.best_step = int(header["num_steps"]), int(header["best_step"])
-            self.stopped_early, self.history = bool(header["stopped_early"]), list(header["history"])
+            self.num_steps = int(header["num_steps"])
+            self.best_step = int(header["best_step"])
+            self.stopped_early = bool(header["stopped_early"])
+            self.history = list(header["history"])
         except (KeyError, TypeError, ValueError, RuntimeError) as err:
             raise ModelFileError(f"{source}: inconsistent TRIL model ({type(err).__name__}: {err})") from err
         self.network.eval()
-        self._train_data = self._val_data = None
+        self._train_data = None
+        self._val_data = None
         return self
 
 

@@ -1,76 +1,20 @@
-"""State-action features ``phi(s, a) = concat(phi(s), onehot(a))``, scaled so ``||phi(s, a)||_2 <= 1``.
+"""The hand-made state bases of the baselines (LSTD-mu, SCIRL, ``BatchIRL(features="handmade")``).
 
-The paper's max-margin analysis needs ``||phi|| <= 1`` (and ``||w|| <= 1``). We scale by a
-constant rather than normalising each sample, so the reward ``w . phi(s, a)`` stays linear in the
-underlying state features: with ``||phi(s)|| <= B`` the constant ``1 / sqrt(B^2 + 1)`` suffices.
+The paper gives LSTD-mu and SCIRL fixed, hand-made features instead of TRIL's learned ``phi(s)``: random
+Fourier features for CartPole and Acrobot, a grid of Gaussian kernels for MountainCar. The basis of each env id
+comes from :data:`HANDMADE_BASES`, which a user can extend (:func:`register_handmade_basis`).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 import torch as th
-from torch import nn
+from gymnasium import spaces
 
-
-class StateActionFeatures(nn.Module):
-    """``phi(s, a)`` from a state feature module, for ``n_actions`` discrete actions.
-
-    :param state_features: maps a batch of flattened, preprocessed observations (B, obs_dim) to
-        (B, state_dim) state features ``phi(s)``; frozen here (IRL treats phi as fixed)
-    :param state_dim: width of ``phi(s)``
-    :param n_actions: number of discrete actions
-    :param state_norm_bound: an upper bound on ``||phi(s)||_2`` (``sqrt(state_dim)`` for tanh units)
-    """
-
-    def __init__(self, state_features: nn.Module, state_dim: int, n_actions: int, state_norm_bound: float) -> None:
-        super().__init__()
-        if state_dim < 1 or n_actions < 1 or not state_norm_bound > 0:
-            raise ValueError("state_dim and n_actions must be >= 1 and state_norm_bound > 0")
-        self.state_features = state_features
-        for param in self.state_features.parameters():
-            param.requires_grad_(False)
-        self.state_dim = state_dim
-        self.n_actions = n_actions
-        self.scale = 1.0 / math.sqrt(state_norm_bound**2 + 1.0)
-
-    @property
-    def dim(self) -> int:
-        """Width ``d`` of ``phi(s, a)``."""
-        return self.state_dim + self.n_actions
-
-    @th.no_grad()
-    def state(self, observations: th.Tensor) -> th.Tensor:
-        """Scaled state part: (B, state_dim)."""
-        return self.state_features(observations) * self.scale
-
-    @th.no_grad()
-    def forward(self, observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
-        """``phi(s, a)`` for paired observations (B, obs_dim) and actions (B,): (B, d)."""
-        onehot = nn.functional.one_hot(actions.long(), self.n_actions).to(observations.dtype)
-        return th.cat([self.state(observations), onehot * self.scale], dim=1)
-
-    @th.no_grad()
-    def all_actions(self, observations: th.Tensor) -> th.Tensor:
-        """``phi(s, a)`` for every action: (B, n_actions, d)."""
-        state = self.state(observations)
-        batch = state.shape[0]
-        eye = th.eye(self.n_actions, dtype=state.dtype, device=state.device) * self.scale
-        return th.cat([state.unsqueeze(1).expand(batch, self.n_actions, -1), eye.expand(batch, -1, -1)], dim=2)
-
-    @th.no_grad()
-    def expected(self, observations: th.Tensor, action_probs: th.Tensor) -> th.Tensor:
-        """``E_{a ~ pi(s)} phi(s, a)`` given (B, n_actions) probabilities: (B, d)."""
-        return th.cat([self.state(observations), action_probs.to(observations.dtype) * self.scale], dim=1)
-
-
-# ----- hand-made bases of the baselines (LSTD-mu, SCIRL) -----------------------------------------
-# The paper gives LSTD-mu and SCIRL fixed, hand-made features instead of TRIL's learned phi(s). This section
-# is appended to the module, hence its own imports here.
-
-from typing import TYPE_CHECKING  # noqa: E402
-
-from gymnasium import spaces  # noqa: E402
+from sb3_batchirl.features.base import ProductStateActionFeatures, SavedStateFeatures, register_state_features
 
 if TYPE_CHECKING:
     from sb3_batchirl.data.buffer import DemonstrationBuffer
@@ -79,7 +23,8 @@ if TYPE_CHECKING:
 RFF_GAMMAS: tuple[float, ...] = (0.1, 0.5, 1.0, 5.0)
 
 
-class RandomFourierStateFeatures(nn.Module):
+@register_state_features
+class RandomFourierStateFeatures(SavedStateFeatures):
     """Random Fourier features (Rahimi & Recht, 2007) of a mixture of RBF kernels, on standardised states.
 
     For one kernel ``k(x, y) = exp(-gamma ||x - y||^2)`` the features ``sqrt(2 / D) cos(W x + b)`` with
@@ -94,6 +39,7 @@ class RandomFourierStateFeatures(nn.Module):
     :param seed: seeds ``W`` and ``b`` (a private torch generator, so global RNG state is untouched)
     """
 
+    kind = "random_fourier"
     weight: th.Tensor
     bias: th.Tensor
     mean: th.Tensor
@@ -108,19 +54,45 @@ class RandomFourierStateFeatures(nn.Module):
         seed: int = 0,
     ) -> None:
         super().__init__()
-        mean, std = th.as_tensor(mean, dtype=th.float32).reshape(-1), th.as_tensor(std, dtype=th.float32).reshape(-1)
+        mean = th.as_tensor(mean, dtype=th.float32).reshape(-1)
+        std = th.as_tensor(std, dtype=th.float32).reshape(-1)
         if mean.shape != std.shape or not all(g > 0 for g in gammas) or n_per_gamma < 1 or not gammas:
             raise ValueError("need mean and std of one shape, positive gammas and n_per_gamma >= 1")
         gen = th.Generator().manual_seed(int(seed))
-        obs_dim, self.n_features = mean.numel(), len(gammas) * n_per_gamma
+        obs_dim = mean.numel()
+        self.n_features = len(gammas) * n_per_gamma
         # W ~ N(0, 2 gamma I) per block: the spectral density of exp(-gamma ||x - y||^2).
         scales = th.cat([th.full((n_per_gamma,), math.sqrt(2.0 * g)) for g in gammas])
         self.register_buffer("weight", th.randn(self.n_features, obs_dim, generator=gen) * scales[:, None])
         self.register_buffer("bias", th.rand(self.n_features, generator=gen) * 2.0 * math.pi)
         self.register_buffer("mean", mean)
         self.register_buffer("std", th.where(std < 1e-8, th.ones_like(std), std))
-        self.gammas, self.seed = tuple(float(g) for g in gammas), int(seed)
+        self.gammas = tuple(float(g) for g in gammas)
+        self.n_per_gamma = int(n_per_gamma)
+        self.seed = int(seed)
         self.norm_bound = math.sqrt(2.0)  # sum of D terms (2 / D) cos^2 <= 2
+
+    def config(self) -> dict[str, Any]:
+        """``obs_dim``, ``gammas``, ``n_per_gamma`` and ``seed`` (the statistics and draws are tensors)."""
+        return {
+            "obs_dim": self.mean.numel(),
+            "gammas": list(self.gammas),
+            "n_per_gamma": self.n_per_gamma,
+            "seed": self.seed,
+        }
+
+    @classmethod
+    def state_shapes(cls, config: dict[str, Any]) -> dict[str, tuple[int, ...]]:
+        """``weight`` (D, obs_dim), ``bias`` (D,), ``mean`` and ``std`` (obs_dim,)."""
+        n, obs_dim = len(config["gammas"]) * int(config["n_per_gamma"]), int(config["obs_dim"])
+        return {"weight": (n, obs_dim), "bias": (n,), "mean": (obs_dim,), "std": (obs_dim,)}
+
+    @classmethod
+    def from_config(cls, config: dict[str, Any]) -> RandomFourierStateFeatures:
+        """The skeleton of :meth:`config`'s module (zero mean, unit std until the saved tensors load)."""
+        obs_dim = int(config["obs_dim"])
+        gammas = tuple(float(g) for g in config["gammas"])
+        return cls(th.zeros(obs_dim), th.ones(obs_dim), gammas, int(config["n_per_gamma"]), int(config["seed"]))
 
     @classmethod
     def from_buffer(cls, buffer: DemonstrationBuffer, **kwargs: object) -> RandomFourierStateFeatures:
@@ -145,7 +117,8 @@ def _theta_bound(spacing_over_width: float, terms: int = 50) -> float:
     return 1.0 + 2.0 * sum(math.exp(-((m * spacing_over_width) ** 2)) for m in range(1, terms))
 
 
-class GaussianKernelStateFeatures(nn.Module):
+@register_state_features
+class GaussianKernelStateFeatures(SavedStateFeatures):
     """Gaussian kernels on a regular grid over a bounded box: the paper's MountainCar basis (5 x 5 = 25).
 
     ``phi_k(s) = exp(-0.5 sum_d ((s_d - c_kd) / sigma_d)^2)`` with centres ``c_k`` on an ``n_per_dim``-point
@@ -159,12 +132,14 @@ class GaussianKernelStateFeatures(nn.Module):
     :param width_scale: kernel width in units of the grid spacing
     """
 
+    kind = "gaussian_grid"
     centres: th.Tensor
     sigma: th.Tensor
 
     def __init__(self, low: th.Tensor, high: th.Tensor, n_per_dim: int = 5, width_scale: float = 1.0) -> None:
         super().__init__()
-        low, high = th.as_tensor(low, dtype=th.float64).reshape(-1), th.as_tensor(high, dtype=th.float64).reshape(-1)
+        low = th.as_tensor(low, dtype=th.float64).reshape(-1)
+        high = th.as_tensor(high, dtype=th.float64).reshape(-1)
         if n_per_dim < 2 or not width_scale > 0 or low.shape != high.shape:
             raise ValueError("need n_per_dim >= 2, width_scale > 0 and low, high of one shape")
         if not bool(th.all(th.isfinite(low) & th.isfinite(high) & (high > low))):
@@ -176,6 +151,28 @@ class GaussianKernelStateFeatures(nn.Module):
         self.register_buffer("sigma", (width_scale * (high - low) / (n_per_dim - 1)).float())
         self.n_features = centres.shape[0]
         self.norm_bound = math.sqrt(_theta_bound(1.0 / width_scale) ** low.numel())
+        self.low = low.tolist()
+        self.high = high.tolist()
+        self.n_per_dim = int(n_per_dim)
+        self.width_scale = float(width_scale)
+
+    def config(self) -> dict[str, Any]:
+        """The box ``low``, ``high``, ``n_per_dim`` and ``width_scale``."""
+        return {"low": self.low, "high": self.high, "n_per_dim": self.n_per_dim, "width_scale": self.width_scale}
+
+    @classmethod
+    def state_shapes(cls, config: dict[str, Any]) -> dict[str, tuple[int, ...]]:
+        """``centres`` (n_per_dim ** obs_dim, obs_dim) and ``sigma`` (obs_dim,)."""
+        obs_dim, n_per_dim = len(config["low"]), int(config["n_per_dim"])
+        if not 1 <= obs_dim <= 16 or not 2 <= n_per_dim <= 2**20:  # a grid in more dimensions does not fit memory
+            raise ValueError(f"a Gaussian grid needs 1 to 16 dimensions and 2 to 2**20 points each, got {config}")
+        return {"centres": (n_per_dim**obs_dim, obs_dim), "sigma": (obs_dim,)}
+
+    @classmethod
+    def from_config(cls, config: dict[str, Any]) -> GaussianKernelStateFeatures:
+        """The grid of :meth:`config` (its saved tensors then load over the same values)."""
+        low, high = th.tensor(config["low"], dtype=th.float64), th.tensor(config["high"], dtype=th.float64)
+        return cls(low, high, int(config["n_per_dim"]), float(config["width_scale"]))
 
     @classmethod
     def from_space(cls, space: spaces.Box, **kwargs: float) -> GaussianKernelStateFeatures:
@@ -191,47 +188,44 @@ class GaussianKernelStateFeatures(nn.Module):
         return th.exp(-0.5 * (z**2).sum(dim=2))
 
 
-class ProductStateActionFeatures(StateActionFeatures):
-    """``phi(s, a) = phi(s) (x) onehot(a)``: a copy of ``phi(s)`` per action, as the baselines' papers use.
+#: ``builder(observation_space, buffer, seed) -> state basis``: one hand-made basis, fitted to an env's space and
+#: its training demonstrations (None when only the space is known).
+HandmadeBasis = Callable[[spaces.Space, "DemonstrationBuffer | None", int], SavedStateFeatures]
 
-    Entry ``a * state_dim + j`` holds ``phi_j(s)`` when the action is ``a`` and 0 otherwise, so a linear
-    function of ``phi(s, a)`` is a separate linear function of ``phi(s)`` per action (tabular one-hot
-    ``(s, a)`` features when ``phi(s)`` is one-hot). ``||phi(s, a)|| = ||phi(s)||``, so the constant scale is
-    ``1 / state_norm_bound``. Same interface as :class:`StateActionFeatures`; only the layout differs.
 
-    :param state_features: maps (B, obs_dim) flattened observations to (B, state_dim); frozen here
-    :param state_dim: width of ``phi(s)``
-    :param n_actions: number of discrete actions
-    :param state_norm_bound: an upper bound on ``||phi(s)||_2``
+def gaussian_grid_basis(space: spaces.Space, buffer: DemonstrationBuffer | None, seed: int) -> SavedStateFeatures:
+    """The paper's MountainCar basis: 25 Gaussian kernels on a 5 x 5 grid over the bounded observation box."""
+    if not isinstance(space, spaces.Box):
+        raise ValueError(f"Gaussian kernels need a bounded Box observation space, got {space}")
+    return GaussianKernelStateFeatures.from_space(space)
+
+
+def random_fourier_basis(space: spaces.Space, buffer: DemonstrationBuffer | None, seed: int) -> SavedStateFeatures:
+    """The paper's CartPole and Acrobot basis: 100 random Fourier RBF features on standardised states."""
+    if buffer is None:
+        raise ValueError("random Fourier features standardise states with the training data: pass buffer")
+    return RandomFourierStateFeatures.from_buffer(buffer, seed=seed)
+
+
+#: The hand-made basis of each env id (exact ids); other ids get :func:`random_fourier_basis`. Extend it with
+#: :func:`register_handmade_basis`: the feature map then records its basis, so saved models need no entry.
+HANDMADE_BASES: dict[str, HandmadeBasis] = {
+    "MountainCar-v0": gaussian_grid_basis,
+    "CartPole-v1": random_fourier_basis,
+    "Acrobot-v1": random_fourier_basis,
+}
+
+
+def register_handmade_basis(env_id: str, builder: HandmadeBasis) -> None:
+    """Use ``builder`` for ``env_id``'s hand-made features (``features="handmade"``, LSTD-mu, SCIRL).
+
+    :param env_id: the exact gymnasium id that demonstrations name
+    :param builder: ``(observation_space, buffer, seed) -> state basis``; the basis must be a registered
+        :class:`SavedStateFeatures` for models using it to be saved
     """
-
-    def __init__(self, state_features: nn.Module, state_dim: int, n_actions: int, state_norm_bound: float) -> None:
-        super().__init__(state_features, state_dim, n_actions, state_norm_bound)
-        self.scale = 1.0 / float(state_norm_bound)
-
-    @property
-    def dim(self) -> int:
-        """Width ``d = state_dim * n_actions`` of ``phi(s, a)``."""
-        return self.state_dim * self.n_actions
-
-    @th.no_grad()
-    def expected(self, observations: th.Tensor, action_probs: th.Tensor) -> th.Tensor:
-        """``E_{a ~ pi(s)} phi(s, a) = pi(. | s) (x) phi(s)``: (B, d)."""
-        state = self.state(observations)
-        return (action_probs.to(state.dtype)[:, :, None] * state[:, None, :]).reshape(state.shape[0], -1)
-
-    @th.no_grad()
-    def forward(self, observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
-        """``phi(s, a)`` for paired observations (B, obs_dim) and actions (B,): (B, d)."""
-        return self.expected(observations, nn.functional.one_hot(actions.long(), self.n_actions))
-
-    @th.no_grad()
-    def all_actions(self, observations: th.Tensor) -> th.Tensor:
-        """``phi(s, a)`` for every action: (B, n_actions, d)."""
-        state = self.state(observations)
-        eye = th.eye(self.n_actions, dtype=state.dtype, device=state.device)
-        out = eye[None, :, :, None] * state[:, None, None, :]  # (B, A, A, state_dim): block a of row a
-        return out.reshape(state.shape[0], self.n_actions, -1)
+    if not isinstance(env_id, str) or not callable(builder):
+        raise TypeError("register_handmade_basis(env_id: str, builder: callable)")
+    HANDMADE_BASES[env_id] = builder
 
 
 def handmade_feature_map(
@@ -242,11 +236,11 @@ def handmade_feature_map(
 ) -> ProductStateActionFeatures:
     """The paper's hand-made baseline features for an env: a state basis times ``onehot(a)``.
 
-    ``MountainCar*`` ids get 25 Gaussian kernels on a 5 x 5 grid over the env's observation box (75 dims
-    with 3 actions); every other id (CartPole-v1, Acrobot-v1 in the paper) gets 100 random Fourier RBF
-    features (25 at each gamma in :data:`RFF_GAMMAS`) on states standardised with ``buffer``'s statistics.
-    Given a space instead of an id, a bounded ``Box`` of at most 2 dimensions gets the Gaussian grid and
-    anything else the random features.
+    An env id takes its basis from :data:`HANDMADE_BASES`: ``MountainCar-v0`` gets 25 Gaussian kernels on a
+    5 x 5 grid over the env's observation box (75 dims with 3 actions); every other id (CartPole-v1,
+    Acrobot-v1 in the paper) 100 random Fourier RBF features (25 at each gamma in :data:`RFF_GAMMAS`) on states
+    standardised with ``buffer``'s statistics. Given a space instead of an id, a bounded ``Box`` of at most 2
+    dimensions gets the Gaussian grid and anything else the random features.
 
     :param env_id_or_space: a gymnasium id (made once to read its observation space) or an observation space
     :param buffer: the training demonstrations: standardisation of the random features and ``n_actions``
@@ -257,21 +251,19 @@ def handmade_feature_map(
         import gymnasium as gym
 
         env = gym.make(env_id_or_space)
-        space, env_actions = env.observation_space, getattr(env.action_space, "n", None)
+        space = env.observation_space
+        env_actions = getattr(env.action_space, "n", None)
         env.close()
-        gaussian = env_id_or_space.startswith("MountainCar")
+        builder = HANDMADE_BASES.get(env_id_or_space, random_fourier_basis)
     else:
-        space, env_actions = env_id_or_space, None
-        gaussian = isinstance(space, spaces.Box) and space.is_bounded() and 1 <= space.shape[0] <= 2
+        space = env_id_or_space
+        env_actions = None
+        small_box = isinstance(space, spaces.Box) and space.is_bounded() and 1 <= space.shape[0] <= 2
+        builder = gaussian_grid_basis if small_box else random_fourier_basis
     n_act = buffer.n_actions if buffer is not None else (n_actions if n_actions is not None else env_actions)
     if n_act is None:
         raise ValueError("pass a buffer (or n_actions) so the number of actions is known")
-    state: RandomFourierStateFeatures | GaussianKernelStateFeatures
-    if gaussian:
-        assert isinstance(space, spaces.Box)
-        state = GaussianKernelStateFeatures.from_space(space)
-    elif buffer is None:
-        raise ValueError("random Fourier features standardise states with the training data: pass buffer")
-    else:
-        state = RandomFourierStateFeatures.from_buffer(buffer, seed=seed)
+    state = builder(space, buffer, seed)
+    if state.norm_bound is None:
+        raise ValueError(f"the hand-made basis {type(state).__name__} of {env_id_or_space} has no norm bound")
     return ProductStateActionFeatures(state, state.n_features, int(n_act), state.norm_bound)

@@ -1,0 +1,99 @@
+"""What a :class:`~sb3_batchirl.irl.batch_irl.BatchIRL` model file adds to the offline base class's, read back.
+
+The file keeps the lasting part of the model's :class:`~sb3_batchirl.irl.run_state.BatchIRLRunState`: the history,
+the chosen iterate, ``mu_E``, every iterate's policy, the TRIL model and the feature map. From format version 2 the
+feature map is rebuilt from its own description (``header["feature_map"]``, written by
+:meth:`~sb3_batchirl.features.StateActionFeatures.config`); a version-1 file, which has none, is described from
+its tensors instead (a TRIL encoder, a Gaussian grid or random Fourier features: the only kinds it could hold).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch as th
+
+from sb3_batchirl.features import RFF_GAMMAS, STATE_FEATURES, feature_map_from_config
+from sb3_batchirl.irl.checkpoint import _is_int, parse_history
+from sb3_batchirl.tril.tril import TRIL
+
+if TYPE_CHECKING:
+    from sb3_batchirl.irl.batch_irl import BatchIRL
+
+__all__ = ["restore_model_file"]
+
+
+def restore_model_file(model: BatchIRL, header: dict[str, Any], tensors: dict[str, Any], source: str) -> None:
+    """Put what ``BatchIRL.save`` adds to a model file into ``model.run_state``, checked.
+
+    Wrap the call in :func:`~sb3_batchirl.irl.checkpoint.bad_file_errors`: a misfit raises ``ValueError``,
+    ``KeyError`` or ``TypeError``.
+    """
+    run = model.run_state
+    run.history = parse_history(header["history"])
+    best = header["best_iteration"]
+    if best is not None and not (_is_int(best) and 1 <= best < len(run.history)):
+        raise ValueError(f"best_iteration {best!r} is not an IRL iteration of the history")
+    run.best_iteration = best
+    run.mu_expert = None if header["mu_expert"] is None else np.asarray(header["mu_expert"], dtype=np.float64)
+    run.iterate_states = [tensors[f"iterate_{i}"] for i in range(1, len(run.history))]
+    if header["tril"] is not None:
+        run.tril = TRIL.from_archive_parts(header["tril"], tensors["tril"], model.device, source)
+    if "feature_map" not in tensors:
+        return
+    if model.features == "tril" and run.tril is None:
+        raise ValueError("the file has a TRIL feature map but no TRIL model")
+    state = tensors["feature_map"]
+    n_actions = int(model.action_space.n)  # type: ignore[attr-defined]
+    if header["format_version"] >= 2:
+        config = header["feature_map"]
+    else:
+        config = _version_1_config(model.features, run.tril, state, n_actions, model.seed)
+    feature_map = feature_map_from_config(config, state)
+    dim = len(run.history[0].mu) if run.history else feature_map.dim
+    if feature_map.n_actions != n_actions or feature_map.dim != dim:
+        raise ValueError(
+            f"the feature map has {feature_map.n_actions} actions and {feature_map.dim} features, the model "
+            f"{n_actions} actions and mu of {dim}"
+        )
+    run.feature_map = feature_map
+
+
+def _version_1_config(
+    features: str, tril: TRIL | None, state: dict[str, th.Tensor], n_actions: int, seed: int | None
+) -> dict[str, Any]:
+    """The feature-map config that a version-1 file left out, read off its tensors (it held one of three kinds).
+
+    Version 1 always built the hand-made bases with their default widths (``width_scale`` 1, 25 features per RFF
+    gamma); every tensor is then loaded over the skeleton, so only the layout and sizes matter here.
+    """
+    if features == "tril":
+        assert tril is not None  # checked by the caller
+        return tril.feature_map().config()
+    if "state_features.centres" in state:
+        centres = state["state_features.centres"].double()
+        n, dim = centres.shape
+        kind = "gaussian_grid"
+        arguments: dict[str, Any] = {
+            "low": centres.min(dim=0).values.tolist(),
+            "high": centres.max(dim=0).values.tolist(),
+            "n_per_dim": round(n ** (1.0 / dim)),
+            "width_scale": 1.0,
+        }
+    else:
+        kind = "random_fourier"
+        arguments = {
+            "obs_dim": int(state["state_features.mean"].numel()),
+            "gammas": list(RFF_GAMMAS),
+            "n_per_gamma": int(state["state_features.weight"].shape[0]) // len(RFF_GAMMAS),
+            "seed": int(seed or 0),
+        }
+    basis = STATE_FEATURES[kind].from_config(arguments)
+    return {
+        "layout": "product",
+        "state_dim": basis.n_features,
+        "n_actions": n_actions,
+        "state_norm_bound": basis.norm_bound,
+        "state_features": {"kind": kind, **arguments},
+    }
