@@ -288,14 +288,14 @@ class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
             resume.restore_run(self)
         if self.tril is None:  # Step 0: the TRIL warm start gives pi_0 and phi
             with ckpt.guard(0, "TRIL", self._writer):
-                run.tril = TRIL(train, val, seed=self.seed, device=self.device, **self.tril_kwargs).learn()
+                self.tril = TRIL(train, val, seed=self.seed, device=self.device, **self.tril_kwargs).learn()
             self._writer.write(self, "tril")
         if resume is not None and resume.stage == "tril":
             resume.restore_components(self)  # the global RNGs as they were right after TRIL
         fm = run.feature_map or make_feature_map(self.features, self.tril, train, self.observation_space, self.seed)
         # Step 1: mu_E, discounted per trajectory from its own start
-        run.mu_expert = expert_feature_expectations(train, fm, self.gamma)
-        if not np.all(np.isfinite(run.mu_expert)):
+        self.mu_expert = expert_feature_expectations(train, fm, self.gamma)
+        if not np.all(np.isfinite(self.mu_expert)):
             raise FloatingPointError(f"BatchIRL iteration 0, feature map: mu_E is NaN/inf{self._writer.note()}")
         run.estimator = make_estimator(
             self.estimator, train, val, fm, self.gamma, self.seed, self.device, self.estimator_kwargs, self.tril
@@ -424,7 +424,7 @@ class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
         if not candidates:
             return
         best = max(candidates, key=lambda row: (row.val_accuracy, -row.iteration))
-        self.run_state.best_iteration = best.iteration
+        self.best_iteration = best.iteration
         self.policy.load_state_dict(self.iterate_states[best.iteration - 1])
         self.policy.set_training_mode(False)
 

@@ -73,7 +73,10 @@ class BatchIRLRunState:
 
 
 class RunStateProperties:
-    """The lasting fields of ``self.run_state`` as read-only properties of the model (``model.history``, ...)."""
+    """The lasting fields of ``self.run_state`` as properties of the model (``model.history``, ...).
+
+    ``feature_map`` is read-only: ``learn`` builds it, a model file restores it.
+    """
 
     run_state: BatchIRLRunState
 
@@ -82,25 +85,45 @@ class RunStateProperties:
         """One :class:`~sb3_batchirl.irl.records.IRLIteration` per iteration; row 0 is TRIL's ``pi_0``."""
         return self.run_state.history
 
+    @history.setter
+    def history(self, rows: list[IRLIteration]) -> None:
+        self.run_state.history = rows
+
     @property
     def iterate_states(self) -> list[dict[str, th.Tensor]]:
         """The solver policy's ``state_dict`` of iteration ``i`` at index ``i - 1``."""
         return self.run_state.iterate_states
+
+    @iterate_states.setter
+    def iterate_states(self, states: list[dict[str, th.Tensor]]) -> None:
+        self.run_state.iterate_states = states
 
     @property
     def best_iteration(self) -> int | None:
         """The chosen iterate (by validation accuracy); None before ``learn``."""
         return self.run_state.best_iteration
 
+    @best_iteration.setter
+    def best_iteration(self, iteration: int | None) -> None:
+        self.run_state.best_iteration = iteration
+
     @property
     def tril(self) -> TRIL | None:
         """The TRIL warm start (``pi_0`` and ``phi(s)``); None before ``learn``."""
         return self.run_state.tril
 
+    @tril.setter
+    def tril(self, tril: TRIL | None) -> None:
+        self.run_state.tril = tril
+
     @property
     def mu_expert(self) -> np.ndarray | None:
         """(d,) ``mu_E`` on the training split; None before ``learn``."""
         return self.run_state.mu_expert
+
+    @mu_expert.setter
+    def mu_expert(self, mu: np.ndarray | None) -> None:
+        self.run_state.mu_expert = mu
 
     @property
     def feature_map(self) -> StateActionFeatures | None:
