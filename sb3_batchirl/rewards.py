@@ -23,7 +23,7 @@ from sb3_batchirl.common.preprocessing import obs_array_to_tensor
 from sb3_batchirl.common.type_aliases import RewardFn
 from sb3_batchirl.features import StateActionFeatures
 
-__all__ = ["LearnedReward", "LearnedRewardVecEnvWrapper", "LearnedRewardWrapper", "RewardFn"]
+__all__ = ["LearnedReward", "LearnedRewardVecEnvWrapper", "LearnedRewardWrapper"]  # RewardFn: common.type_aliases
 
 
 class LearnedReward:

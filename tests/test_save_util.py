@@ -261,7 +261,8 @@ def test_newer_format_version(saved: tuple[Path, dict[str, Any]]) -> None:
     path, _ = saved
     header, _ = load_archive(path)
     _rewrite(path, path, header={**header, "format_version": FORMAT_VERSION + 1})
-    with pytest.raises(ModelFileError, match=rf"newer sb3_batchirl \(format v{FORMAT_VERSION + 1}.*upgrade the package"):
+    newer = rf"newer sb3_batchirl \(format v{FORMAT_VERSION + 1}.*upgrade the package"
+    with pytest.raises(ModelFileError, match=newer):
         load_archive(path)
 
 
