@@ -72,29 +72,24 @@ def write_history(model: Any, path: Path) -> None:
 
 
 def feature_names(feature_map: Any, n_weights: int) -> list[str]:
-    """A name per entry of ``phi(s, a)``: ``tril_<j>`` state features then ``action=<a>`` (TRIL's layout), or
-    ``<basis>_<j>|action=<a>`` for the hand-made product features; ``phi_<i>`` for a layout not known here."""
-    from sb3_batchirl.features import (
-        GaussianKernelStateFeatures,
-        ProductStateActionFeatures,
-        RandomFourierStateFeatures,
-        StateActionFeatures,
-    )
+    """A name per entry of ``phi(s, a)``: ``<basis>_<j>`` state features then ``action=<a>`` (TRIL's layout, basis
+    ``tril``), or ``<basis>_<j>|action=<a>`` for the product layout of the hand-made bases; ``phi_<i>`` otherwise."""
+    from sb3_batchirl.features import ProductStateActionFeatures, StateActionFeatures
 
     n_actions, state_dim = int(getattr(feature_map, "n_actions", 0)), int(getattr(feature_map, "state_dim", 0))
+    kind = str(getattr(getattr(feature_map, "state_features", None), "kind", "phi"))
+    kind = "tril" if kind == "tril_encoder" else kind
     if isinstance(feature_map, ProductStateActionFeatures) and n_weights == n_actions * state_dim:
-        basis = feature_map.state_features
-        kind = {GaussianKernelStateFeatures: "gaussian", RandomFourierStateFeatures: "fourier"}.get(type(basis), "phi")
         return [f"{kind}_{j}|action={a}" for a in range(n_actions) for j in range(state_dim)]
     if isinstance(feature_map, StateActionFeatures) and n_weights == n_actions + state_dim:
-        return [f"tril_{j}" for j in range(state_dim)] + [f"action={a}" for a in range(n_actions)]
+        return [f"{kind}_{j}" for j in range(state_dim)] + [f"action={a}" for a in range(n_actions)]
     return [f"phi_{i}" for i in range(n_weights)]
 
 
 def write_weights(model: Any, path: Path) -> None:
     """``reward_weights.csv``: the chosen iterate's ``w``, one named feature per row."""
     weights = np.asarray(model.weights, dtype=np.float64)
-    names = feature_names(getattr(model, "_feature_map", None), len(weights))
+    names = feature_names(getattr(model, "feature_map", None), len(weights))
     with path.open("w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(("feature", "weight"))
