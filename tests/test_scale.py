@@ -12,7 +12,7 @@ import torch as th
 
 import sb3_batchirl.base_class as base_class
 import sb3_batchirl.common.policies as common_policies
-import sb3_batchirl.features as features
+import sb3_batchirl.features.base as features
 import sb3_batchirl.irl.estimators as estimators
 import sb3_batchirl.irl.feature_expectations as feature_expectations
 import sb3_batchirl.tril.tril as tril_module
