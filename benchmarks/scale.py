@@ -21,6 +21,7 @@ import multiprocessing
 import os
 import platform
 import resource
+import sys
 import time
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -158,7 +159,12 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
         rows.append(run_isolated(n, args.seed, args.verbose))
         print_table(rows[-1:])
         meta = {"machine": platform.machine(), "cpu_count": multiprocessing.cpu_count(), "torch": th.__version__}
-        out.write_text(json.dumps({"environment": meta, "argv": list(argv or []), "rows": rows}, indent=1) + "\n")
+        out.write_text(
+            json.dumps(
+                {"environment": meta, "argv": sys.argv[1:] if argv is None else list(argv), "rows": rows}, indent=1
+            )
+            + "\n"
+        )
     print_table(rows)
     print(f"wrote {out}")
     return rows
