@@ -11,6 +11,7 @@ data untiled) runs first unless ``--no-reference``.
 
     python -m benchmarks.scale --sizes 200000 500000 1000000
     python -m benchmarks.scale --sizes 10000000 --no-reference --out-name scale_1e7.json
+    python -m benchmarks.scale --sizes 10000000 --no-reference --memory-only --out-name memory_1e7.json
 """
 
 from __future__ import annotations
@@ -36,6 +37,17 @@ from sb3_batchirl.data.bundled import load_demonstrations
 
 ENV_ID = "CartPole-v1"
 RESULTS = Path("benchmarks/results/scale")
+#: ``--memory-only``: a few gradient steps per learner, so a run makes every data-sized pass and table (its peak
+#: RSS is the data's) in a fraction of the default run's time; its time and score say nothing.
+MEMORY_ONLY: dict[str, Any] = {
+    "n_iterations": 2,
+    "solver_steps": 10,
+    "accuracy_change_tol": 0.0,
+    "epsilon": 0.0,
+    "tril_kwargs": {"max_steps": 10, "eval_interval": 10},
+    "estimator_kwargs": {"max_steps": 10, "eval_interval": 10},
+    "solver_kwargs": {"behaviour_steps": 10},
+}
 
 
 def tiled(buffer: DemonstrationBuffer, n_transitions: int) -> DemonstrationBuffer:
@@ -76,7 +88,9 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * scale / 2**20
 
 
-def run_size(n_transitions: int | None, seed: int = 0, episodes: int = 20, verbose: int = 0) -> dict[str, Any]:
+def run_size(
+    n_transitions: int | None, seed: int = 0, episodes: int = 20, verbose: int = 0, memory_only: bool = False
+) -> dict[str, Any]:
     """One default BatchIRL run on the tiled data (None: the bundled 100 trajectories as they are).
 
     Meant for a fresh process (see :func:`run_isolated`).
@@ -94,7 +108,8 @@ def run_size(n_transitions: int | None, seed: int = 0, episodes: int = 20, verbo
     rss_data = _peak_rss_mb()
     load_before = os.getloadavg()[0]
     learn_began, cpu_began = time.perf_counter(), time.process_time()
-    model = BatchIRL("MlpPolicy", buffer, seed=seed, device="cpu", verbose=verbose).learn()
+    budgets = MEMORY_ONLY if memory_only else {}
+    model = BatchIRL("MlpPolicy", buffer, seed=seed, device="cpu", verbose=verbose, **budgets).learn()
     learn_seconds, learn_cpu = time.perf_counter() - learn_began, time.process_time() - cpu_began
     env = gym.make(ENV_ID)
     env.reset(seed=10_000 + seed)
@@ -116,13 +131,14 @@ def run_size(n_transitions: int | None, seed: int = 0, episodes: int = 20, verbo
         "return": float(ret),  # type: ignore[arg-type]
         "score": (float(ret) - random) / (expert - random),  # type: ignore[arg-type]
         "seed": seed,
+        "memory_only": memory_only,
     }
 
 
-def run_isolated(n_transitions: int | None, seed: int, verbose: int) -> dict[str, Any]:
+def run_isolated(n_transitions: int | None, seed: int, verbose: int, memory_only: bool = False) -> dict[str, Any]:
     """:func:`run_size` in a fresh spawned process, so the peak RSS is that run's alone."""
     with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
-        return pool.submit(run_size, n_transitions, seed, 20, verbose).result()
+        return pool.submit(run_size, n_transitions, seed, 20, verbose, memory_only).result()
 
 
 def print_table(rows: Sequence[dict[str, Any]]) -> None:
@@ -148,6 +164,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     parser.add_argument("--no-reference", action="store_true", help="skip the 100-trajectory reference run")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--verbose", type=int, default=1)
+    parser.add_argument("--memory-only", action="store_true", help="tiny step budgets: the peak RSS only")
     parser.add_argument("--out-dir", default=str(RESULTS))
     parser.add_argument("--out-name", default="scale.json")
     args = parser.parse_args(argv)
@@ -156,7 +173,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     sizes: list[int | None] = ([] if args.no_reference else [None]) + list(args.sizes)
     rows: list[dict[str, Any]] = []
     for n in sizes:
-        rows.append(run_isolated(n, args.seed, args.verbose))
+        rows.append(run_isolated(n, args.seed, args.verbose, args.memory_only))
         print_table(rows[-1:])
         meta = {"machine": platform.machine(), "cpu_count": multiprocessing.cpu_count(), "torch": th.__version__}
         out.write_text(
