@@ -156,15 +156,8 @@ def summarise(rows: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
-def markdown_table(summary: Sequence[dict[str, Any]]) -> str:
-    """One line per (target, condition, agent, mode, |D_e|)."""
+def _table_lines(summary: Sequence[dict[str, Any]]) -> list[str]:
     lines = [
-        "Normalised TRUE return (R - R_random) / (R_expert - R_random), references of the original task's "
-        "bundled data (variants too); mean ± s.e. over seeds.",
-        "",
-        "R_w demo / random: the learned reward's mean on the demonstrations and on a random policy's steps "
-        "(in brackets, the seeds where the random policy gets more).",
-        "",
         "| target env | condition | agent | reward mode | demos | seeds | score | return | R_w demo / random "
         "| seconds |",
         "|---|---|---|---|---:|---:|---:|---:|---:|---:|",
@@ -181,16 +174,45 @@ def markdown_table(summary: Sequence[dict[str, Any]]) -> str:
             f"| {e['score']:.3f} ± {e['score_se']:.3f} | {e['return']:.1f} ± {e['return_se']:.1f} "
             f"| {ranking} | {e['seconds']:.0f} |"
         )
+    return lines
+
+
+def markdown_table(summary: Sequence[dict[str, Any]]) -> str:
+    """One line per (target, condition, agent, mode, |D_e|): fixed-horizon targets first, original tasks second."""
+    from sb3_batchirl.envs.fixed_horizon import TASK_OF
+
+    lines = [
+        "Normalised TRUE return (R - R_random) / (R_expert - R_random), references of the original task's "
+        "bundled data (variants too); mean ± s.e. over seeds. Conditions: the reward the agent trained on "
+        "(learned = BatchIRL; true = the target's own reward), or copied (the policy learned from the "
+        "demonstrations, run as is).",
+        "",
+        "R_w demo / random: the learned reward's mean on the demonstrations and on a random policy's steps "
+        "(in brackets, the seeds where the random policy gets more).",
+    ]
+    fixed = [e for e in summary if e["target"] in TASK_OF]
+    original = [e for e in summary if e["target"] not in TASK_OF]
+    if fixed:
+        lines += [
+            "",
+            "### Fixed horizon: trained without early ends, scored by the original task's true return "
+            "(in the env it was made from)",
+            "",
+            *_table_lines(fixed),
+        ]
+    if original:
+        lines += ["", "### Original tasks (and changed-dynamics variants), with their early ends", ""]
+        lines += _table_lines(original)
     return "\n".join(lines) + "\n"
 
 
-def _panel(ax: Any, entries: list[dict[str, Any]], colours: dict[str, Any], modes: list[str]) -> None:
-    learned = [e for e in entries if e["condition"] == "learned"]
+def _panel(ax: Any, entries: list[dict[str, Any]], colours: dict[str, Any], modes: list[tuple[str, str]]) -> None:
+    learned = [e for e in entries if e["condition"] not in ("true", "copied")]
     sizes = sorted({e["n_demos"] for e in entries if e["condition"] != "true"})
-    bars = sorted({(e["agent"], e["reward_mode"]) for e in learned})
+    bars = sorted({(e["agent"], e["condition"], e["reward_mode"]) for e in learned})
     width = 0.8 / max(len(bars), 1)
     for j, bar in enumerate(bars):
-        points = {e["n_demos"]: e for e in learned if (e["agent"], e["reward_mode"]) == bar}
+        points = {e["n_demos"]: e for e in learned if (e["agent"], e["condition"], e["reward_mode"]) == bar}
         x = [i + (j - (len(bars) - 1) / 2) * width for i, n in enumerate(sizes) if n in points]
         ys = [points[n] for n in sizes if n in points]
         ax.bar(
@@ -200,8 +222,8 @@ def _panel(ax: Any, entries: list[dict[str, Any]], colours: dict[str, Any], mode
             yerr=[e["score_se"] for e in ys],
             capsize=2,
             color=colours[bar[0]],
-            alpha=0.3 + 0.7 * (modes.index(bar[1]) + 1) / len(modes),
-            label=f"{bar[0]}, R_w {bar[1]}",
+            alpha=0.3 + 0.7 * (modes.index(bar[1:]) + 1) / len(modes),
+            label=f"{bar[0]}, {bar[1]} {bar[2]}",
         )
     for e in (e for e in entries if e["condition"] == "true"):
         ax.axhline(e["score"], linestyle="--", color=colours[e["agent"]], label=f"{e['agent']} on the true reward")
@@ -230,7 +252,8 @@ def plot(summary: Sequence[dict[str, Any]], path: str | Path) -> Path:
     targets = sorted({e["target"] for e in summary})
     agents = sorted({e["agent"] for e in summary if e["condition"] != "copied"})
     colours = {a: colormaps["tab10"](i) for i, a in enumerate(agents)}
-    modes = sorted({e["reward_mode"] for e in summary if e["condition"] == "learned"})  # a shade each, in every panel
+    # A shade per (reward source, mode), the same in every panel.
+    modes = sorted({(e["condition"], e["reward_mode"]) for e in summary if e["condition"] not in ("true", "copied")})
     cols = min(max(len(targets), 1), 3)  # originals sort before the sb3_batchirl/ variants: one row each
     rows = math.ceil(max(len(targets), 1) / cols)
     fig = Figure(figsize=(5.2 * cols, 4.2 * rows), layout="constrained")

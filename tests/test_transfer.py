@@ -11,7 +11,7 @@ from gymnasium import spaces
 from stable_baselines3.common.env_util import make_vec_env
 from torch import nn
 
-from benchmarks import transfer
+from benchmarks import transfer, transfer_agents, transfer_rewards
 from benchmarks import transfer_plots as results
 from sb3_batchirl.common.kwargs_check import ConfigError
 from sb3_batchirl.data.bundled import load_demonstrations
@@ -39,12 +39,12 @@ def cartpole_demos():
 
 
 def test_parse_mode() -> None:
-    assert transfer.parse_mode("state_action") == ("state_action", frozenset())
-    assert transfer.parse_mode("normalised") == ("state_action", frozenset({"normalised"}))
-    assert transfer.parse_mode("state_max+signed+shaped") == ("state_max", frozenset({"signed", "shaped"}))
+    assert transfer_rewards.parse_mode("state_action") == ("state_action", frozenset())
+    assert transfer_rewards.parse_mode("normalised") == ("state_action", frozenset({"normalised"}))
+    assert transfer_rewards.parse_mode("state_max+signed+shaped") == ("state_max", frozenset({"signed", "shaped"}))
     for bad in ("", "state_only+state_max", "normalised+normalised", "nonsense", "state_only+"):
         with pytest.raises(ValueError):
-            transfer.parse_mode(bad)
+            transfer_rewards.parse_mode(bad)
 
 
 def test_base_modes_are_mean_and_max_over_actions(cartpole_demos) -> None:
@@ -57,19 +57,19 @@ def test_base_modes_are_mean_and_max_over_actions(cartpole_demos) -> None:
         ("state_only", table.mean(axis=1)),
         ("state_max", table.max(axis=1)),
     ):
-        reward, shaped = transfer.make_reward(learned, base, cartpole_demos)
+        reward, shaped = transfer_rewards.make_reward(learned, base, cartpole_demos)
         got = reward(obs, acts)
         assert got.shape == (50,) and got.dtype == np.float32 and not shaped
         np.testing.assert_allclose(got, want, rtol=1e-6)
-    state_only, _ = transfer.make_reward(learned, "state_only", cartpole_demos)
+    state_only, _ = transfer_rewards.make_reward(learned, "state_only", cartpole_demos)
     np.testing.assert_array_equal(state_only(obs, acts), state_only(obs, 1 - acts))  # the action does not matter
     with pytest.raises(ValueError):
         state_only(obs, acts[:10])
 
 
-@pytest.mark.parametrize("base", transfer.BASES)
+@pytest.mark.parametrize("base", transfer_rewards.BASES)
 def test_normalised_is_standard_on_the_demonstrations(base: str, cartpole_demos) -> None:
-    reward, _ = transfer.make_reward(random_reward(4, 2), f"{base}+normalised", cartpole_demos)
+    reward, _ = transfer_rewards.make_reward(random_reward(4, 2), f"{base}+normalised", cartpole_demos)
     flat = cartpole_demos.flat()
     values = reward(flat["observations"], flat["actions"]).astype(np.float64)
     assert abs(values.mean()) < 1e-5 and abs(values.std() - 1.0) < 1e-5
@@ -79,7 +79,7 @@ def test_signed_follows_how_the_demonstrations_end(cartpole_demos) -> None:
     # CartPole's expert is cut by the time limit (survival pays: R >= 0); MountainCar's reaches the goal (R <= 0).
     mountain = load_demonstrations("MountainCar-v0").subsample(3, seed=0)
     for demos, obs_dim, sign in ((cartpole_demos, 4, 1.0), (mountain, 2, -1.0)):
-        reward, _ = transfer.make_reward(random_reward(obs_dim, demos.n_actions), "signed", demos)
+        reward, _ = transfer_rewards.make_reward(random_reward(obs_dim, demos.n_actions), "signed", demos)
         flat = demos.flat()
         values = sign * reward(flat["observations"], flat["actions"])
         assert values.min() == pytest.approx(0.0, abs=1e-5) and values.max() > 0.1
@@ -88,7 +88,7 @@ def test_signed_follows_how_the_demonstrations_end(cartpole_demos) -> None:
 def test_potential_shaping_adds_the_discounted_potential_difference() -> None:
     gamma, potential = 0.9, (lambda obs: np.asarray(obs)[:, 2] * 10.0)  # pole angle
     zero = lambda obs, acts: np.zeros(len(obs), dtype=np.float32)  # noqa: E731
-    venv = transfer.PotentialShaping(
+    venv = transfer_rewards.PotentialShaping(
         LearnedRewardVecEnvWrapper(make_vec_env("CartPole-v1", 2, seed=0), zero), potential, gamma
     )
     obs, ended = venv.reset(), 0
@@ -108,22 +108,29 @@ def test_potential_shaping_adds_the_discounted_potential_difference() -> None:
 
 
 def test_agent_config_takes_the_zoo_entry_and_scales_it() -> None:
-    full = transfer.agent_config("dqn", "CartPole-v1")
+    full = transfer_agents.agent_config("dqn", "CartPole-v1")
     assert full["n_timesteps"] == 50_000 and full["kwargs"]["learning_starts"] == 1000
     assert full["kwargs"]["policy_kwargs"] == {"net_arch": [256, 256]}
-    small = transfer.agent_config("dqn", "CartPole-v1", scale=0.01)
+    small = transfer_agents.agent_config("dqn", "CartPole-v1", scale=0.01)
     assert small["n_timesteps"] == 500 and small["kwargs"]["learning_starts"] == 100  # still trains
-    ppo = transfer.agent_config("ppo", "sb3_batchirl/MountainCarWeak-v0")  # a variant: its original's entry
+    ppo = transfer_agents.agent_config("ppo", "sb3_batchirl/MountainCarWeak-v0")  # a variant: its original's entry
     assert ppo["normalize"] and ppo["n_envs"] == 16 and ppo["n_timesteps"] == 1_000_000
-    schedule = transfer._decode(transfer.agent_config("ppo", "CartPole-v1")["kwargs"])["learning_rate"]
+    schedule = transfer_agents._decode(transfer_agents.agent_config("ppo", "CartPole-v1")["kwargs"])["learning_rate"]
     assert schedule(1.0) == pytest.approx(1e-3) and schedule(0.0) == 0.0
     with pytest.raises(ConfigError):
-        transfer.agent_config("a2c", "CartPole-v1")
+        transfer_agents.agent_config("a2c", "CartPole-v1")
+
+
+def settings(*argv: str) -> dict:
+    return transfer.settings_from(transfer.build_parser().parse_args(list(argv)))
 
 
 def jobs(scale: float = 0.01) -> list[transfer.Job]:
     return transfer.build_jobs(
-        ["CartPole-v1"], [10], [0, 1], ["dqn"], ["state_action", "normalised"], ["original", "variant"], scale, {}, 5
+        settings(
+            *("--envs", "CartPole-v1", "--n-demos", "10", "--seeds", "0", "1", "--agents", "dqn"),
+            *("--reward-modes", "state_action", "normalised", "--timesteps-scale", str(scale), "--episodes", "5"),
+        )
     )
 
 
@@ -168,19 +175,7 @@ def test_quick_run_end_to_end_and_resume(tmp_path, capsys) -> None:
     argv = ["--quick", "--reward-modes", "state_action", "state_only+shaped", "--out", str(out)]
     transfer.main(argv)
     rows = results.read_rows(out / "runs.csv")
-    assert len(rows) == len(
-        transfer.build_jobs(
-            ["CartPole-v1"],
-            [10],
-            [0],
-            ["dqn", "ppo"],
-            ["state_action", "state_only+shaped"],
-            ["original", "variant"],
-            0.01,
-            {},
-            5,
-        )
-    )
+    assert len(rows) == len(transfer.build_jobs(settings(*argv)))
     assert all(r["status"] == "ok" for r in rows), [r["error"] for r in rows if r["status"] != "ok"]
     assert all(math.isfinite(float(r["score"])) for r in rows)
     assert {r["target"] for r in rows} == {"CartPole-v1", "sb3_batchirl/CartPoleLongPole-v1"}
@@ -233,3 +228,119 @@ def test_summary_counts_the_seeds_where_the_random_policy_gets_more_reward() -> 
     assert "ranked" not in true
     table = results.markdown_table([learned, true])
     assert "| 1.33 / 1.17 (2/3) |" in table and "| 1.0 ± 0.0 |  |" in table
+
+
+# ----- fixed-horizon targets and baseline rewards --------------------------------------------------------------------
+def test_targets_map_to_the_fixed_horizon_and_variant_envs() -> None:
+    want = {
+        "original": "CartPole-v1",
+        "variant": "sb3_batchirl/CartPoleLongPole-v1",
+        "fixed_horizon": "sb3_batchirl/FixedHorizonCartPole-v1",
+        "fixed_horizon_variant": "sb3_batchirl/FixedHorizonCartPoleLongPole-v1",
+    }
+    for target, env_id in want.items():
+        assert transfer.target_env("CartPole-v1", target) == env_id
+    # Scored in the env with early ends it was made from; the zoo entry is the original task's.
+    assert transfer_agents.scoring_env("sb3_batchirl/FixedHorizonCartPole-v1") == "CartPole-v1"
+    assert transfer_agents.scoring_env(want["fixed_horizon_variant"]) == want["variant"]
+    assert transfer_agents.scoring_env("Acrobot-v1") == "Acrobot-v1"
+    weak = transfer_agents.agent_config("ppo", "sb3_batchirl/FixedHorizonMountainCarWeak-v0")
+    assert weak == transfer_agents.agent_config("ppo", "MountainCar-v0")
+    with pytest.raises(ValueError, match="target"):
+        transfer.target_env("CartPole-v1", "elsewhere")
+
+
+def test_jobs_of_every_reward_source() -> None:
+    st = settings(
+        *("--envs", "MountainCar-v0", "--n-demos", "10", "100", "--seeds", "0", "1", "--agents", "ppo"),
+        *("--targets", "fixed_horizon", "--rewards", *transfer.REWARDS, "--reward-modes", "state_action"),
+        *("--baseline-modes", "state_action+signed", "normalised", "--set", "red.n_steps:7", "scirl.l2:0.5"),
+    )
+    grid = transfer.build_jobs(st)
+    assert {j.target for j in grid} == {"sb3_batchirl/FixedHorizonMountainCar-v0"}
+    count = lambda c: sum(j.condition == c for j in grid)  # noqa: E731
+    assert count("true") == 2 and count("copied") == 2 * 2 * 2 and count("learned") == 2 * 2
+    assert count("sign") == 2 * 2 and {j.reward_mode for j in grid if j.condition == "sign"} == {"-"}
+    for source in ("paper_loop", "lstd_mu", "scirl", "red", "bc"):
+        assert count(source) == 2 * 2 * 2  # |D_e| x modes x seeds
+    red = next(j for j in grid if j.condition == "red")
+    assert red.config["reward"] == {"red_kwargs": {"n_steps": 7}}
+    learned = next(j for j in grid if j.condition == "learned")
+    assert "red" not in learned.config["irl"] and "scirl" not in learned.config["irl"]
+    assert len({j.key for j in grid}) == len(grid)
+
+
+def test_source_configs() -> None:
+    overrides = {"gamma": 0.9, "tril_kwargs": {"max_steps": 10}, "bc": {"batch_size": 8}, "scirl": {"l2": 1.0}}
+    cfg = transfer_rewards.source_config
+    assert cfg("learned", overrides) == {"gamma": 0.9, "tril_kwargs": {"max_steps": 10}}
+    bc = cfg("bc", overrides)
+    assert bc["tril_kwargs"] == {"max_steps": 10, "batch_size": 8, "transition_weight": 0.0}
+    assert bc["validation_fraction"] == 0.3
+    lstd = cfg("lstd_mu", overrides)
+    assert lstd["estimator"] == "lstd_mu" and lstd["features"] == "handmade" and lstd["gamma"] == 0.9
+    assert cfg("scirl", overrides) == {"scirl_kwargs": {"l2": 1.0}, "validation_fraction": 0.3, "gamma": 0.9}
+    paper = cfg("paper_loop", overrides)
+    assert paper == {**cfg("learned", overrides), **transfer_rewards.paper_loop_overrides()}
+    with pytest.raises(ValueError, match="unknown reward source"):
+        cfg("gail", overrides)
+
+
+def test_baseline_rewards_closed_forms(cartpole_demos) -> None:
+    mountain = load_demonstrations("MountainCar-v0").subsample(3, seed=0)
+    assert transfer_rewards.data_sign(cartpole_demos) == 1.0 and transfer_rewards.data_sign(mountain) == -1.0
+    sign = transfer_rewards.baseline_reward("sign", "MountainCar-v0", mountain, 0, {})
+    obs = mountain.flat()["observations"][:4]
+    np.testing.assert_array_equal(sign(obs, np.zeros(4)), -np.ones(4, dtype=np.float32))
+    assert sign.all_actions(obs).shape == (4, 3)
+
+    class Fixed:  # pi(a | s) known: [0.25, 0.75] everywhere
+        def action_probabilities(self, observations: np.ndarray) -> np.ndarray:
+            return np.tile([0.25, 0.75], (len(observations), 1))
+
+    log_pi = transfer_rewards.LogPolicyReward(Fixed())
+    np.testing.assert_allclose(
+        log_pi(obs[:, :1].repeat(4, 1), np.array([0, 1, 1, 0])), np.log([0.25, 0.75, 0.75, 0.25])
+    )
+    state = transfer_rewards.StateTableReward(lambda o, a=None: np.asarray(o)[:, 0], 3)
+    np.testing.assert_allclose(state.all_actions(obs), np.repeat(obs[:, :1], 3, axis=1))
+    with pytest.raises(ValueError, match="observations but"):
+        state(obs, np.zeros(3))
+
+
+def test_a_fixed_horizon_run_trains_there_and_is_scored_in_the_original(monkeypatch, cartpole_demos) -> None:
+    seen: dict[str, object] = {}
+
+    def fake_train(cfg, env_id, seed, reward=None, shaped=False):
+        seen["train"], seen["reward"] = env_id, reward
+        return "policy", None
+
+    def fake_score(policy, env_id, episodes, seed, norm=None):
+        seen["score"] = env_id
+        return 21.61, 0.0
+
+    monkeypatch.setattr(transfer, "train_agent", fake_train)
+    monkeypatch.setattr(transfer, "score", fake_score)
+    st = settings("--quick", "--targets", "fixed_horizon", "--rewards", "sign", "--agents", "ppo")
+    (job,) = transfer.build_jobs(st)
+    row = transfer.run_job(job, "unused")
+    assert row["status"] == "ok" and row["score"] == pytest.approx(0.0)  # 21.61 is the random reference
+    assert seen["train"] == "sb3_batchirl/FixedHorizonCartPole-v1" and seen["score"] == "CartPole-v1"
+    assert row["reward_demo"] == row["reward_random"] == 1.0  # CartPole's demonstrations survive: +1
+
+
+def test_quick_baselines_in_the_fixed_horizon_env_end_to_end(tmp_path) -> None:
+    out = tmp_path / "fixed"
+    transfer.main(
+        [
+            *("--quick", "--targets", "fixed_horizon", "--rewards", "sign", "red", "bc", "scirl", "--agents", "ppo"),
+            *("--timesteps-scale", "0.005", "--episodes", "2", "--out", str(out)),
+        ]
+    )
+    rows = results.read_rows(out / "runs.csv")
+    assert sorted(r["condition"] for r in rows) == ["bc", "red", "scirl", "sign"]
+    assert all(r["status"] == "ok" for r in rows), [r["error"] for r in rows if r["status"] != "ok"]
+    assert not (out / "models").exists()  # no BatchIRL was needed
+    table = (out / "table.md").read_text()
+    assert "### Fixed horizon" in table and "### Original tasks" not in table
+    assert "| sb3_batchirl/FixedHorizonCartPole-v1 | red | ppo | state_action+signed | 10 | 1 |" in table
