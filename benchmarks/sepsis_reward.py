@@ -20,6 +20,7 @@ three computed exactly here (optimal: planning on ``R = P(survive next)``, gamma
 
     python -m benchmarks.sepsis_reward --seeds 0 1 2 3 4 --out benchmarks/results/sepsis_reward
     python -m benchmarks.sepsis_reward --rewards paper_loop --set contrast:None ...   # the paper's loop
+    python -m benchmarks.sepsis_reward --report-only --out benchmarks/results/sepsis_reward   # table of every run
     python -m benchmarks.sepsis_reward --quick --out /tmp/sepsis_quick
 """
 
@@ -198,6 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
     add("--keep-leaky", action="store_true", help="keep max_dose_vaso and input_4hourly (they leak the action)")
     add("--set", nargs="*", default=[], metavar="KEY:VALUE", help="BatchIRL overrides (source.key: one source's)")
     add("--quick", action="store_true", help="smoke run: 300 patients, tiny budgets")
+    add("--report-only", action="store_true", help="run nothing: tabulate every run in OUT/runs.jsonl")
     add("--out", default="benchmarks/results/sepsis_reward")
     return parser
 
@@ -220,14 +222,20 @@ def main(argv: list[str] | None = None) -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
-    with (out / "runs.jsonl").open("a") as log:  # each run as it finishes: a killed benchmark keeps its rows
-        for control in args.controls:
-            for source in args.rewards:
-                for seed in args.seeds:
-                    rows.append(run(control, source, seed, st))
-                    print(json.dumps(rows[-1]), file=log, flush=True)
-                    print(json.dumps(rows[-1]), flush=True)
-    refs = references(args.controls, args.seeds, st)
+    if args.report_only:  # every run in OUT/runs.jsonl, the last of each (control, source, mode, seed)
+        lines = (out / "runs.jsonl").read_text().splitlines() if (out / "runs.jsonl").is_file() else []
+        latest = {(r["control"], r["source"], r["mode"], r["seed"]): r for r in map(json.loads, lines)}
+        rows = list(latest.values())
+        st.update(controls=sorted({r["control"] for r in rows}), seeds=sorted({r["seed"] for r in rows}))
+    else:
+        with (out / "runs.jsonl").open("a") as log:  # each run as it finishes: a killed benchmark keeps its rows
+            for control in args.controls:
+                for source in args.rewards:
+                    for seed in args.seeds:
+                        rows.append(run(control, source, seed, st))
+                        print(json.dumps(rows[-1]), file=log, flush=True)
+                        print(json.dumps(rows[-1]), flush=True)
+    refs = references(st["controls"], st["seeds"], st)
     table = markdown_table(rows, refs)
     (out / "table.md").write_text(table)
     record = {"settings": st, "references": refs, "runs": rows, "versions": versions()}
