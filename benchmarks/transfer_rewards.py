@@ -217,8 +217,9 @@ def source_config(source: str, overrides: dict[str, Any]) -> dict[str, Any]:
     shared = {k: v for k, v in overrides.items() if k not in _OWN_KEYS}
     if source == "learned":
         return shared
-    if source == "paper_loop":
-        return deep_merge(shared, {**overrides.get("paper_loop", {}), **paper_loop_overrides()})
+    if source == "paper_loop":  # the paper's weight step: the new reward's settings do not apply to it
+        paper = {k: v for k, v in shared.items() if k not in ("weight_method", "contrast", "contrast_kwargs")}
+        return deep_merge(paper, {**overrides.get("paper_loop", {}), **paper_loop_overrides()})
     if source in ("lstd_mu", "scirl"):
         config = method_config(source, {**shared, source: overrides.get(source, {})}, "handmade")
         return (

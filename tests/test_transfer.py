@@ -281,7 +281,7 @@ def test_source_configs() -> None:
     lstd = cfg("lstd_mu", overrides)
     assert lstd["estimator"] == "lstd_mu" and lstd["features"] == "handmade" and lstd["gamma"] == 0.9
     assert cfg("scirl", overrides) == {"scirl_kwargs": {"l2": 1.0}, "validation_fraction": 0.3, "gamma": 0.9}
-    paper = cfg("paper_loop", overrides)
+    paper = cfg("paper_loop", {**overrides, "weight_method": "discriminator", "contrast_kwargs": {"horizon": 3}})
     assert paper == {**cfg("learned", overrides), **transfer_rewards.paper_loop_overrides()}
     with pytest.raises(ValueError, match="unknown reward source"):
         cfg("gail", overrides)
