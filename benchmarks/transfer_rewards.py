@@ -217,16 +217,16 @@ def source_config(source: str, overrides: dict[str, Any]) -> dict[str, Any]:
     shared = {k: v for k, v in overrides.items() if k not in _OWN_KEYS}
     if source == "learned":
         return shared
-    if source == "paper_loop":  # the paper's weight step: the new reward's settings do not apply to it
-        paper = {k: v for k, v in shared.items() if k not in ("weight_method", "contrast", "contrast_kwargs")}
+    # The paper's loop and its LSTD-mu baseline keep the paper's weight step: the new reward's settings do not apply.
+    paper = {k: v for k, v in shared.items() if k not in ("weight_method", "contrast", "contrast_kwargs")}
+    if source == "paper_loop":
         return deep_merge(paper, {**overrides.get("paper_loop", {}), **paper_loop_overrides()})
-    if source in ("lstd_mu", "scirl"):
+    if source == "lstd_mu":
+        config = method_config(source, {**paper, source: overrides.get(source, {})}, "handmade")
+        return {**config["batchirl_kwargs"], **paper_loop_overrides()}
+    if source == "scirl":
         config = method_config(source, {**shared, source: overrides.get(source, {})}, "handmade")
-        return (
-            config["batchirl_kwargs"]
-            if source == "lstd_mu"
-            else {k: config[k] for k in ("scirl_kwargs", "validation_fraction", "gamma")}
-        )
+        return {k: config[k] for k in ("scirl_kwargs", "validation_fraction", "gamma")}
     if source == "bc":
         tril = deep_merge(shared.get("tril_kwargs", {}), overrides.get("bc", {}))
         return {"tril_kwargs": {**tril, "transition_weight": 0.0}, "validation_fraction": _fraction(shared)}
