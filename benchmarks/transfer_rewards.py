@@ -71,7 +71,10 @@ class ModeReward:
     def __init__(self, reward: TableReward, base: str = "state_action", shift: float = 0.0, scale: float = 1.0):
         if base not in BASES or not scale > 0:
             raise ValueError(f"base must be one of {BASES} and scale > 0")
-        self.reward, self.base, self.shift, self.scale = reward, base, float(shift), float(scale)
+        self.reward = reward
+        self.base = base
+        self.shift = float(shift)
+        self.scale = float(scale)
 
     def state_value(self, observations: np.ndarray) -> np.ndarray:
         """The action-free part: mean (``state_max``: max) over actions, transformed: (B,)."""
@@ -115,7 +118,8 @@ class PotentialShaping(VecEnvWrapper):
 
     def __init__(self, venv: VecEnv, potential: Callable[[np.ndarray], np.ndarray], gamma: float) -> None:
         super().__init__(venv)
-        self.potential, self.gamma = potential, gamma
+        self.potential = potential
+        self.gamma = gamma
         self._phi = np.zeros(venv.num_envs, dtype=np.float32)
 
     def reset(self) -> Any:
@@ -145,7 +149,8 @@ class ConstantReward:
     """
 
     def __init__(self, value: float, n_actions: int) -> None:
-        self.value, self.n_actions = float(value), int(n_actions)
+        self.value = float(value)
+        self.n_actions = int(n_actions)
 
     def __call__(self, observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
         if len(np.asarray(actions).reshape(-1)) != len(observations):
@@ -185,7 +190,8 @@ class StateTableReward:
     """
 
     def __init__(self, reward: Callable[..., np.ndarray], n_actions: int) -> None:
-        self.reward, self.n_actions = reward, int(n_actions)
+        self.reward = reward
+        self.n_actions = int(n_actions)
 
     def __call__(self, observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
         if len(np.asarray(actions).reshape(-1)) != len(observations):

@@ -67,3 +67,11 @@ def test_bad_settings_raise() -> None:
         red.reward(demos.flat()["observations"][:2], np.array([0, 2]))
     with pytest.raises(ValueError, match="observations but"):
         red.reward(demos.flat()["observations"][:2], np.array([0]))
+
+
+def test_takes_imitations_four_argument_call(fitted: RED) -> None:
+    flat = fitted.buffer.flat()
+    obs, acts, nxt = flat["observations"][:5], flat["actions"][:5], flat["next_observations"][:5]
+    np.testing.assert_array_equal(fitted.reward(obs, acts, nxt, np.zeros(5, dtype=bool)), fitted.reward(obs, acts))
+    with pytest.raises(ValueError, match="next_observations"):
+        fitted.reward(obs, acts, nxt[:3])

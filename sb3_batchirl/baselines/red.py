@@ -42,12 +42,30 @@ class REDReward:
     def __init__(self, red: RED) -> None:
         if red.sigma is None:
             raise RuntimeError("call RED.learn() before asking for its reward")
-        self.red, self.sigma = red, float(red.sigma)
-        self.observation_space, self.n_actions = red.observation_space, red.n_actions
+        self.red = red
+        self.sigma = float(red.sigma)
+        self.observation_space = red.observation_space
+        self.n_actions = red.n_actions
 
-    def __call__(self, observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        """Rewards of (B, *obs_shape) observations and (B,) actions, as a (B,) float32 array."""
+    def __call__(
+        self,
+        observations: np.ndarray,
+        actions: np.ndarray,
+        next_observations: np.ndarray | None = None,
+        dones: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Rewards of (B, *obs_shape) observations and (B,) actions, as a (B,) float32 array.
+
+        :param observations: the states ``s``
+        :param actions: the actions ``a``
+        :param next_observations: accepted for imitation's ``RewardFn`` call, as ``LearnedReward`` does (only its
+            length is checked)
+        :param dones: likewise
+        """
         error = self.red.squared_error(observations, actions)
+        for name, extra in (("next_observations", next_observations), ("dones", dones)):
+            if extra is not None and len(extra) != len(error):
+                raise ValueError(f"got {len(error)} observations but {len(extra)} {name}")
         return np.exp(-self.sigma * error).astype(np.float32)
 
     def all_actions(self, observations: np.ndarray) -> np.ndarray:
@@ -89,9 +107,14 @@ class RED:
             raise ValueError(f"sigma must be > 0 (or None to set it from the data), got {sigma}")
         if n_steps < 1 or batch_size < 1 or out_dim < 1 or not learning_rate > 0:
             raise ValueError("RED needs n_steps, batch_size and out_dim >= 1 and learning_rate > 0")
-        self.buffer, self.observation_space = buffer, buffer.observation_space
-        self.n_actions, self.sigma = buffer.n_actions, sigma
-        self.learning_rate, self.n_steps, self.batch_size, self.seed = learning_rate, n_steps, batch_size, seed
+        self.buffer = buffer
+        self.observation_space = buffer.observation_space
+        self.n_actions = buffer.n_actions
+        self.sigma = sigma
+        self.learning_rate = learning_rate
+        self.n_steps = n_steps
+        self.batch_size = batch_size
+        self.seed = seed
         in_dim = flat_obs_dim(self.observation_space)
         with th.random.fork_rng(devices=[]):  # seeded without touching torch's global RNG
             th.manual_seed(seed)

@@ -84,7 +84,8 @@ class FixedHorizonWrapper(gym.Wrapper):
         self._absorbing_obs: np.ndarray | None = None
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
-        self._ended, self._absorbing_obs = False, None
+        self._ended = False
+        self._absorbing_obs = None
         obs, info = self.env.reset(**kwargs)
         return obs, {**info, "task_ended": False}
 
