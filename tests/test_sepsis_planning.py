@@ -32,6 +32,7 @@ def clinicians(model: sepsis.SepsisModel) -> np.ndarray:
     return model.expert_policy[:N_PATIENT_STATES]
 
 
+@pytest.mark.slow
 def test_survival_matches_the_chain_solve_and_the_published_figures(model) -> None:
     clin = survival(model, clinicians(model))
     assert clin["survival"] == pytest.approx(sepsis.survival_rate(model, model.clinician_vaso()), abs=1e-10)
@@ -43,6 +44,7 @@ def test_survival_matches_the_chain_solve_and_the_published_figures(model) -> No
     )
 
 
+@pytest.mark.slow
 def test_planning_on_the_survival_reward_finds_the_published_optimum(model) -> None:
     # R(s, a) = P(survive next | s, a): the discounted return tends to the survival probability as gamma -> 1.
     reward = model.tx_mat[:N_PATIENT_STATES, :, SURVIVAL]
@@ -72,6 +74,7 @@ def test_the_plan_satisfies_bellman_optimality(model, control: str) -> None:
         assert evaluate_reward(model, other, reward, gamma)["return"] < best
 
 
+@pytest.mark.slow
 def test_evaluate_reward_closed_forms(model) -> None:
     clin = clinicians(model)
     assert evaluate_reward(model, clin, np.full((N_PATIENT_STATES, 25), -2.0), 0.9)["per_step"] == pytest.approx(-2.0)

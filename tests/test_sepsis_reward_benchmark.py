@@ -39,6 +39,7 @@ def test_reward_tables_follow_the_joint_action_index() -> None:
         sepsis_reward.reward_table(FluidAware(), "shaped", demos, model, "vaso", True)
 
 
+@pytest.mark.slow
 def test_quick_run_end_to_end(tmp_path) -> None:
     out = tmp_path / "sepsis"
     sepsis_reward.main(["--quick", "--controls", "vaso", "joint", "--rewards", "sign", "red", "--out", str(out)])

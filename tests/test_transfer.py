@@ -330,6 +330,7 @@ def test_a_fixed_horizon_run_trains_there_and_is_scored_in_the_original(monkeypa
     assert row["reward_demo"] == row["reward_random"] == 1.0  # CartPole's demonstrations survive: +1
 
 
+@pytest.mark.slow
 def test_quick_baselines_in_the_fixed_horizon_env_end_to_end(tmp_path) -> None:
     out = tmp_path / "fixed"
     transfer.main(
