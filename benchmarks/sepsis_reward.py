@@ -3,8 +3,11 @@
 Per seed, a clinician cohort of ``--n-trajectories`` patients is drawn from the ICU-Sepsis model (data seed = the
 seed) and a reward ``R`` is learned from it by a reward source (``--rewards``: ``learned`` is BatchIRL at the
 ``--set`` settings, ``paper_loop`` BatchIRL with ``contrast=None``; ``red``, ``bc`` and ``sign`` are the baselines of
-:mod:`benchmarks.transfer_rewards`), in ``--reward-mode`` (default ``state_action+signed``: the sign rule from how
-the demonstrations end). Then, on the known tabular model (:mod:`sb3_batchirl.envs.sepsis_planning`):
+:mod:`benchmarks.transfer_rewards`). BatchIRL's reward is used in ``--reward-mode``; its default ``auto`` is
+``model.learned_reward`` as users get it where the model carries a reward transform (the sign rule from how the
+demonstrations end), else ``state_action+signed`` (that rule applied here). The baselines are used in
+``--baseline-mode`` (default ``state_action+signed``), the ``sign`` constant as is. Then, on the known tabular model
+(:mod:`sb3_batchirl.envs.sepsis_planning`):
 
 - the ``R``-optimal policy (policy iteration, discount ``--gamma``) and its exact survival without a horizon;
 - the exact expected ``R`` (discounted return from ``d_0`` and mean per step) of the clinicians, of random and of
@@ -96,13 +99,26 @@ def bc_survival(buffer: DemonstrationBuffer, seed: int, model: sepsis.SepsisMode
     return greedy_survival(bc, model, control, st["drop_leaky"])
 
 
+def _mode(source: str, irl: Any, st: dict[str, Any]) -> str:
+    """The reward mode a source is used in (see the module docstring)."""
+    if source == "sign":
+        return "-"  # the constant is used as is
+    if irl is None:
+        return str(st["baseline_mode"])
+    if st["reward_mode"] != "auto":
+        return str(st["reward_mode"])
+    return "state_action" if getattr(irl, "reward_transform", None) is not None else "state_action+signed"
+
+
 def run(control: str, source: str, seed: int, st: dict[str, Any]) -> dict[str, Any]:
     """One (control, source, seed): learn R, plan, score everything exactly."""
-    model, drop, gamma = sepsis.load_sepsis_model(), st["drop_leaky"], st["gamma"]
+    model = sepsis.load_sepsis_model()
+    drop = st["drop_leaky"]
+    gamma = st["gamma"]
     buffer = cohort(st["n_trajectories"], seed, drop, control)
     began = time.perf_counter()
     reward, irl = learn_reward(source, buffer, seed, st["overrides"])
-    mode = "-" if source == "sign" else st["reward_mode"]  # the constant is used as is
+    mode = _mode(source, irl, st)
     row: dict[str, Any] = {"control": control, "source": source, "mode": mode, "seed": seed}
     row["train_seconds"] = time.perf_counter() - began
     table = reward_table(reward, "state_action" if source == "sign" else mode, buffer, model, control, drop)
@@ -192,7 +208,8 @@ def build_parser() -> argparse.ArgumentParser:
     add = parser.add_argument
     add("--controls", nargs="+", choices=plan.CONTROLS, default=list(plan.CONTROLS))
     add("--rewards", nargs="+", choices=REWARDS, default=["learned"], help="reward sources")
-    add("--reward-mode", default="state_action+signed", help="mode of the learned rewards (see benchmarks.transfer)")
+    add("--reward-mode", default="auto", help="mode of BatchIRL's reward (see benchmarks.transfer; auto: see above)")
+    add("--baseline-mode", default="state_action+signed", help="mode of the baselines' rewards")
     add("--seeds", type=int, nargs="+", default=[0])
     add("--n-trajectories", type=int, default=10_000, help="clinician patients per cohort")
     add("--gamma", type=float, default=0.99, help="discount of the planner (BatchIRL's default gamma)")
@@ -211,6 +228,7 @@ def main(argv: list[str] | None = None) -> None:
     st: dict[str, Any] = {
         "n_trajectories": 300 if args.quick else args.n_trajectories,
         "reward_mode": args.reward_mode,
+        "baseline_mode": args.baseline_mode,
         "gamma": args.gamma,
         "drop_leaky": not args.keep_leaky,
         "overrides": deep_merge(quick, parse_overrides(args.set)),
