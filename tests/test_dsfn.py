@@ -98,7 +98,7 @@ def test_matches_closed_form_successor_features(mode: str) -> None:
     states = np.repeat(np.arange(N_STATES), N_ACTIONS)
     estimate = dsfn.mu_sa(states, np.tile(np.arange(N_ACTIONS), N_STATES)).reshape(truth.shape)
     assert max_relative_error(estimate, truth) <= 0.05
-    np.testing.assert_allclose(dsfn.mu_all(np.arange(N_STATES)), estimate, rtol=1e-6)
+    np.testing.assert_allclose(dsfn.mu_all(np.arange(N_STATES)), estimate, rtol=1e-6, atol=1e-6)  # float32 near 0
     # mu^pi is the start-state average of E_{a ~ pi(s0)} mu(s0, a).
     starts = dsfn.raw_start_obs
     want = np.mean([TARGET_PROBS[s] @ truth[s] for s in starts], axis=0)

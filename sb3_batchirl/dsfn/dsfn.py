@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -21,6 +22,7 @@ from sb3_batchirl.common.policies import action_probabilities
 from sb3_batchirl.common.preprocessing import obs_array_to_tensor
 from sb3_batchirl.common.training import clip_grad_norm, torch_cpu_threads
 from sb3_batchirl.data.buffer import DemonstrationBuffer
+from sb3_batchirl.dsfn.intervals import LowSupportWarning, StartBounds, mean_interval, start_bounds
 from sb3_batchirl.dsfn.model_rows import TransitionModel, with_model_rows
 from sb3_batchirl.dsfn.policies import (
     FeatureMap,
@@ -34,7 +36,7 @@ from sb3_batchirl.dsfn.policies import (
 )
 from sb3_batchirl.dsfn.steps import StepPlan, predict, set_returns, step_batch, step_plan
 
-__all__ = ["DSFN", "MODES", "DSFNResult"]
+__all__ = ["DSFN", "MODES", "DSFNResult", "LowSupportWarning"]
 
 START_ESTIMATES = ("tree_backup", "network")
 _MIN_REFRESH = 50  # gradient steps between tree-backup passes on data up to 50k transitions
@@ -81,6 +83,15 @@ class DSFNResult:
         the training transitions whose next action is known (0 for the expert's own policy)
     :param clipped_fraction: fraction of bootstrapped entries clamped to the feasible box at the last refresh
     :param history: ``(step, val_td_error)`` at every validation check
+    :param support: in [0, 1], ``1 - E[gamma^tau]`` averaged over the start states, ``tau`` the first step at which
+        ``pi`` leaves the data (takes an action the data did not take there, or runs past a time-limit cut): 1 when
+        ``pi`` follows the data throughout, 0 when it leaves at once (see :mod:`sb3_batchirl.dsfn.intervals`)
+    :param start_low: (n, d) per start state, a lower bound on ``E_{a ~ pi(s0)} mu(s0, a)`` whose mean over
+        start states is at most ``mu^pi`` in expectation, for any network (what :meth:`interval` reads)
+    :param start_high: (n, d) the same, upper
+    :param feasible_low: (d,) lower corner of the feasible box of ``mu``
+    :param feasible_high: (d,) upper corner
+    :param interval_seconds: the part of ``train_seconds`` spent on the bounds and the support
     """
 
     mu: np.ndarray
@@ -91,6 +102,21 @@ class DSFNResult:
     off_support_mass: float
     clipped_fraction: float
     history: tuple[tuple[int, float], ...]
+    support: float
+    start_low: np.ndarray
+    start_high: np.ndarray
+    feasible_low: np.ndarray
+    feasible_high: np.ndarray
+    interval_seconds: float
+
+    def interval(self, level: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
+        """``(low, high)``, each shaped like ``mu``: a confidence interval for ``mu^pi`` at nominal coverage ``level``
+        per coordinate. Wide where ``pi`` leaves the data (nothing there is learned from data, whatever ``mu``
+        says), as narrow as the start states' spread where it follows them.
+
+        :param level: nominal coverage in (0, 1)
+        """
+        return mean_interval(self.start_low, self.start_high, level, (self.feasible_low, self.feasible_high))
 
 
 class DSFN:
@@ -148,6 +174,8 @@ class DSFN:
     :param transition_model: ``(obs, actions) -> next obs`` (numpy, raw observations): adds, for every data state
         and every action the data did not take there, a row with the one-step target at the predicted next state
         (see :mod:`sb3_batchirl.dsfn.model_rows`); None trains on the data's rows only
+    :param min_support: :meth:`evaluate` warns (:class:`LowSupportWarning`) when the result's ``support`` is below
+        this
     :param num_threads: torch threads while training (these tiny networks run fastest on one); None keeps torch's
     :param device: torch device or ``"auto"``
     :param seed: seeds the network initialisation and the minibatch stream
@@ -181,6 +209,7 @@ class DSFN:
         feature_bounds: tuple[np.ndarray, np.ndarray] | None = None,
         start_estimate: str = "tree_backup",
         transition_model: TransitionModel | None = None,
+        min_support: float = 0.5,
         num_threads: int | None = 1,
         device: th.device | str = "auto",
         seed: int | None = None,
@@ -190,7 +219,9 @@ class DSFN:
             raise ValueError(f"mode must be one of {sorted(MODES)}, got {mode!r}")
         if start_estimate not in START_ESTIMATES:
             raise ValueError(f"start_estimate must be one of {START_ESTIMATES}, got {start_estimate!r}")
-        self.start_estimate = start_estimate
+        if not 0.0 <= min_support <= 1.0:
+            raise ValueError(f"min_support must lie in [0, 1] (0 never warns), got {min_support!r}")
+        self.start_estimate, self.min_support = start_estimate, float(min_support)
         given = dict(learning_rate=learning_rate, tau=tau, trace=trace, residual=residual)
         given.update(support_weight=support_weight, clip_targets=clip_targets, max_grad_norm=max_grad_norm)
         given.update(plateau_decay=plateau_decay)
@@ -324,9 +355,24 @@ class DSFN:
             )
             steps, converged, history = self._fit(tables, val_tables)
             returns, clipped = self.rule.targets(self.target, self.train, tables)
-            mu = self._start_value(policy, start_observations, deterministic, returns)
+            given = start_observations is not None
+            raw = np.asarray(start_observations) if given else self.raw_start_obs
+            probs = th.as_tensor(action_probabilities(policy, raw, self.n_actions, deterministic), dtype=th.float32)
+            obs, probs = self._flat(raw), probs.to(self.device)
+            mu = self._start_value(obs, probs, None if given else returns)
+            bounds_began = time.perf_counter()
+            bounds = start_bounds(
+                self.train,
+                tables,
+                None if given else self._start_rows,
+                probs,
+                self.feature_map.all_actions(obs).float(),
+                (self.low, self.high),
+                self.gamma,
+            )
+            bound_seconds = time.perf_counter() - bounds_began
         known = float(self.train.next_known.sum())
-        return DSFNResult(
+        result = DSFNResult(
             mu=mu,
             n_steps=steps,
             val_td_error=history[-1][1],
@@ -335,6 +381,26 @@ class DSFN:
             off_support_mass=1.0 - float(tables.next_prob.sum()) / known if known > 0 else 0.0,
             clipped_fraction=clipped,
             history=tuple(history),
+            **self._bound_fields(bounds, bound_seconds),
+        )
+        if result.support < self.min_support:
+            warnings.warn(
+                f"DSFN: the policy leaves the data early (support {result.support:.2f} < {self.min_support}): its "
+                "mu is extrapolated where no data were seen; result.interval(0.9) says how far off it may be",
+                LowSupportWarning,
+                stacklevel=2,
+            )
+        return result
+
+    def _bound_fields(self, bounds: StartBounds, seconds: float) -> dict[str, Any]:
+        box = [b.double().cpu().numpy() for b in (self.low, self.high)]
+        return dict(
+            support=float(bounds.support.mean()),
+            start_low=bounds.low,
+            start_high=bounds.high,
+            feasible_low=box[0],
+            feasible_high=box[1],
+            interval_seconds=seconds,
         )
 
     def training_state(self) -> dict[str, Any]:
@@ -362,17 +428,17 @@ class DSFN:
         self.optimizer.load_state_dict(state["optimizer"])
         self._generator.set_state(state["generator"].cpu())
 
-    def _start_value(self, policy: Any, start_observations: Any, deterministic: bool, returns: th.Tensor) -> np.ndarray:
-        raw = self.raw_start_obs if start_observations is None else np.asarray(start_observations)
-        probs = th.as_tensor(action_probabilities(policy, raw, self.n_actions, deterministic), dtype=th.float32)
-        mu_all = self._mu_all(self._flat(raw))
-        if start_observations is None and self.start_estimate == "tree_backup":
+    def _start_value(self, obs: th.Tensor, probs: th.Tensor, returns: th.Tensor | None) -> np.ndarray:
+        """``mu^pi`` at start states ``obs`` (B, obs_dim) with ``pi(. | s0)`` ``probs``; ``returns`` are the
+        tree-backup returns of the data's rows when the start states are the data's own (else None)."""
+        mu_all = self._mu_all(obs)
+        if returns is not None and self.start_estimate == "tree_backup":
             # mu(s0, a_data) from the tree-backup return along the data: for the data's own policy that is the
             # Monte-Carlo sum itself, with no function-approximation error at the start.
             actions = self.train.actions[self._start_rows]
             mu_all[th.arange(len(actions), device=mu_all.device), actions] = returns[self._start_rows]
         # mu^pi = mean over the start states s0 of E_{a ~ pi(s0)} mu(s0, a)
-        expected = (probs.to(self.device).unsqueeze(2) * mu_all).sum(dim=1)
+        expected = (probs.unsqueeze(2) * mu_all).sum(dim=1)
         return expected.mean(dim=0).double().cpu().numpy()
 
     def _flat(self, observations: Any) -> th.Tensor:

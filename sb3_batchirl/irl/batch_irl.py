@@ -367,7 +367,10 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         flat = self._val.flat()
         probs = action_probabilities(policy, flat["observations"], self._val.n_actions)
         accuracy = float(np.mean(probs.argmax(axis=1) == flat["actions"]))
-        extra = {k: float(getattr(result, k)) for k in ("val_td_error", "off_support_mass") if hasattr(result, k)}
+        keys = ("val_td_error", "off_support_mass", "support")
+        extra: dict[str, Any] = {k: float(getattr(result, k)) for k in keys if hasattr(result, k)}
+        if hasattr(result, "interval"):  # DSFN's nominal-90% interval for mu (see sb3_batchirl.dsfn.intervals)
+            extra["mu_low_90"], extra["mu_high_90"] = (bound.tolist() for bound in result.interval(0.9))
         return IRLIteration(
             iteration=i,
             policy="TRIL" if i == 0 else "OfflineDDQN",

@@ -1,0 +1,121 @@
+"""DSFN's intervals and support score against a stochastic tabular MDP with closed-form ``mu^pi``."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from gymnasium import spaces
+
+from sb3_batchirl.data import DemonstrationBuffer
+from sb3_batchirl.dsfn import DSFN, LowSupportWarning
+from tests.test_dsfn import onehot_features
+
+N_S, N_A, GAMMA, END = 4, 2, 0.9, 0.15  # END: chance that a step is terminal, whatever (s, a)
+_rng = np.random.default_rng(123)
+P = _rng.dirichlet(np.ones(N_S), size=(N_S, N_A))  # P[s, a] = distribution of s'
+START = np.full(N_S, 1.0 / N_S)
+EXPERT = np.array([0, 1, 1, 0])  # the data's deterministic policy
+ONE_STEP = {"max_steps": 1, "eval_interval": 1, "device": "cpu"}  # the bounds use no network: skip training
+
+
+def phi_table() -> np.ndarray:
+    """(S, A, d) ``phi(s, a) = concat(onehot(s), onehot(a)) / sqrt(2)``, as ``onehot_features`` computes it."""
+    table = np.zeros((N_S, N_A, N_S + N_A))
+    for s in range(N_S):
+        for a in range(N_A):
+            table[s, a, s] = table[s, a, N_S + a] = 1.0 / np.sqrt(2.0)
+    return table
+
+
+def true_mu(probs: np.ndarray) -> np.ndarray:
+    """Closed form: ``mu = (I - gamma (1 - END) P^pi)^{-1} phi`` over (s, a), averaged over START and ``pi``."""
+    transition = np.einsum("sat,tb->satb", P, probs).reshape(N_S * N_A, N_S * N_A)
+    mu_sa = np.linalg.solve(np.eye(N_S * N_A) - GAMMA * (1.0 - END) * transition, phi_table().reshape(N_S * N_A, -1))
+    return np.einsum("s,sa,sad->d", START, probs, mu_sa.reshape(N_S, N_A, -1))
+
+
+def expert_data(n_episodes: int, seed: int) -> DemonstrationBuffer:
+    """Episodes of the deterministic expert, each ended by a terminal step (chance END per step)."""
+    rng = np.random.default_rng(seed)
+    columns: dict[str, list] = {k: [] for k in ("obs", "act", "next", "term")}
+    for _ in range(n_episodes):
+        s, done = int(rng.choice(N_S, p=START)), False
+        while not done:
+            a, s_next, done = int(EXPERT[s]), int(rng.choice(N_S, p=P[s, EXPERT[s]])), bool(rng.random() < END)
+            for key, value in zip(columns, (s, a, s_next, done), strict=True):
+                columns[key].append(value)
+            s = s_next
+    arrays = [np.array(columns[k]) for k in columns]
+    truncated = np.zeros(len(arrays[0]), dtype=bool)
+    return DemonstrationBuffer(spaces.Discrete(N_S), spaces.Discrete(N_A), *arrays, truncated, device="cpu")
+
+
+def eps_policy(eps: float) -> np.ndarray:
+    """(S, A) the expert's action with probability ``1 - eps``, else uniform."""
+    return (1.0 - eps) * np.eye(N_A)[EXPERT] + eps / N_A
+
+
+def table_policy(probs: np.ndarray):
+    return lambda obs: probs[np.asarray(obs, dtype=np.int64).reshape(-1)]
+
+
+def evaluate(probs: np.ndarray, buffer: DemonstrationBuffer, **kwargs):
+    return DSFN(buffer, onehot_features(N_S, N_A), gamma=GAMMA, seed=0, **ONE_STEP, **kwargs).evaluate(
+        table_policy(probs)
+    )
+
+
+def test_intervals_cover_the_closed_form_at_the_nominal_rate() -> None:
+    """The data's own policy on fresh data sets: every miss is sampling error, and coverage is the nominal rate
+    within its own sampling error (300 data sets x 6 coordinates, correlated within a data set)."""
+    truth, levels = true_mu(eps_policy(0.0)), (0.5, 0.9)
+    hits: dict[float, list[np.ndarray]] = {level: [] for level in levels}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", LowSupportWarning)  # the data's own policy is on the data throughout
+        for seed in range(300):
+            result = evaluate(eps_policy(0.0), expert_data(25, seed))
+            np.testing.assert_allclose(result.start_low, result.start_high, atol=1e-5)  # all seen: nothing to bound
+            for level in levels:
+                low, high = result.interval(level)
+                hits[level].append((low <= truth) & (truth <= high))
+    assert result.support == 1.0
+    for level in levels:
+        coverage = np.mean(hits[level])
+        assert abs(coverage - level) <= 0.05, (level, coverage)
+        assert np.all(np.mean(hits[level], axis=0) >= level - 0.1)  # every coordinate, not only the pool
+
+
+def test_identification_bounds_hold_for_policies_that_leave_the_data() -> None:
+    """On lots of data the sampling part vanishes: the truth sits between the mean bounds, the interval widens and
+    the support falls as the policy leaves the data, and a policy wholly off the data gets support 0."""
+    buffer = expert_data(2000, seed=1)
+    widths, supports = [], []
+    for eps in (0.0, 0.1, 0.3, 1.0):
+        result = evaluate(eps_policy(eps), buffer, min_support=0.0)
+        truth = true_mu(eps_policy(eps))
+        low, high = result.interval(0.99)
+        assert np.all(low <= truth) and np.all(truth <= high), eps
+        widths.append(float(np.mean(high - low)))
+        supports.append(result.support)
+    assert widths == sorted(widths) and supports == sorted(supports, reverse=True)
+    with pytest.warns(LowSupportWarning, match="support 0.00"):
+        off = evaluate(1.0 - eps_policy(0.0), buffer)  # never the expert's action
+    assert off.support == 0.0
+    on = evaluate(eps_policy(0.0), buffer)
+    assert np.all(np.subtract(*off.interval(0.9)[::-1]) > 10 * np.subtract(*on.interval(0.9)[::-1]))
+    low, high = off.interval(0.9)
+    assert np.all(off.feasible_low <= low) and np.all(high <= off.feasible_high)
+
+
+def test_start_observations_off_the_data_are_not_covered_and_bad_levels_are_refused() -> None:
+    dsfn = DSFN(expert_data(30, seed=2), onehot_features(N_S, N_A), gamma=GAMMA, seed=0, **ONE_STEP)
+    with pytest.warns(LowSupportWarning):
+        result = dsfn.evaluate(table_policy(eps_policy(0.0)), start_observations=np.arange(N_S))
+    assert result.support == 0.0 and result.start_low.shape == (N_S, N_S + N_A)
+    for level in (0.0, 1.0, 90):
+        with pytest.raises(ValueError, match="level"):
+            result.interval(level)
+    with pytest.raises(ValueError, match="min_support"):
+        DSFN(expert_data(3, seed=2), onehot_features(N_S, N_A), min_support=1.5, device="cpu")
