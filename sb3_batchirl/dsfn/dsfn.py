@@ -10,7 +10,6 @@ import copy
 import time
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -22,7 +21,7 @@ from sb3_batchirl.common.policies import action_probabilities
 from sb3_batchirl.common.preprocessing import obs_array_to_tensor
 from sb3_batchirl.common.training import clip_grad_norm, torch_cpu_threads
 from sb3_batchirl.data.buffer import DemonstrationBuffer
-from sb3_batchirl.dsfn.intervals import LowSupportWarning, StartBounds, mean_interval, start_bounds
+from sb3_batchirl.dsfn.intervals import LowSupportWarning, StartBounds, start_bounds
 from sb3_batchirl.dsfn.model_rows import TransitionModel, with_model_rows
 from sb3_batchirl.dsfn.policies import (
     FeatureMap,
@@ -34,6 +33,7 @@ from sb3_batchirl.dsfn.policies import (
     support_loss,
     transition_tensors,
 )
+from sb3_batchirl.dsfn.result import DSFNResult
 from sb3_batchirl.dsfn.steps import StepPlan, predict, set_returns, step_batch, step_plan
 
 __all__ = ["DSFN", "MODES", "DSFNResult", "LowSupportWarning"]
@@ -68,55 +68,6 @@ MODES: dict[str, dict[str, Any]] = {
         plateau_decay=0.5,
     ),
 }
-
-
-@dataclass(frozen=True)
-class DSFNResult:
-    """Outcome of one :meth:`DSFN.evaluate` call.
-
-    :param mu: (d,) ``mu^pi``: mean over the start states of ``E_{a ~ pi(s0)} mu(s0, a)``
-    :param n_steps: gradient steps taken in this call
-    :param val_td_error: final validation error against the mode's targets, ``sum ||delta||^2 / sum ||G||^2``
-    :param train_seconds: wall-clock seconds of the call, precomputation included
-    :param converged: True when stopped by the validation rule, False when the step budget ran out
-    :param off_support_mass: mean probability ``pi`` puts on actions other than the data's next action, over
-        the training transitions whose next action is known (0 for the expert's own policy)
-    :param clipped_fraction: fraction of bootstrapped entries clamped to the feasible box at the last refresh
-    :param history: ``(step, val_td_error)`` at every validation check
-    :param support: in [0, 1], ``1 - E[gamma^tau]`` averaged over the start states, ``tau`` the first step at which
-        ``pi`` leaves the data (takes an action the data did not take there, or runs past a time-limit cut): 1 when
-        ``pi`` follows the data throughout, 0 when it leaves at once (see :mod:`sb3_batchirl.dsfn.intervals`)
-    :param start_low: (n, d) per start state, a lower bound on ``E_{a ~ pi(s0)} mu(s0, a)`` whose mean over
-        start states is at most ``mu^pi`` in expectation, for any network (what :meth:`interval` reads)
-    :param start_high: (n, d) the same, upper
-    :param feasible_low: (d,) lower corner of the feasible box of ``mu``
-    :param feasible_high: (d,) upper corner
-    :param interval_seconds: the part of ``train_seconds`` spent on the bounds and the support
-    """
-
-    mu: np.ndarray
-    n_steps: int
-    val_td_error: float
-    train_seconds: float
-    converged: bool
-    off_support_mass: float
-    clipped_fraction: float
-    history: tuple[tuple[int, float], ...]
-    support: float
-    start_low: np.ndarray
-    start_high: np.ndarray
-    feasible_low: np.ndarray
-    feasible_high: np.ndarray
-    interval_seconds: float
-
-    def interval(self, level: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
-        """``(low, high)``, each shaped like ``mu``: a confidence interval for ``mu^pi`` at nominal coverage ``level``
-        per coordinate. Wide where ``pi`` leaves the data (nothing there is learned from data, whatever ``mu``
-        says), as narrow as the start states' spread where it follows them.
-
-        :param level: nominal coverage in (0, 1)
-        """
-        return mean_interval(self.start_low, self.start_high, level, (self.feasible_low, self.feasible_high))
 
 
 class DSFN:
