@@ -11,7 +11,8 @@ whatever a network extrapolates there. So the interval has two parts:
 
   where ``gamma * c_lo`` bounds the unseen continuation after ``(s', a')`` (``c_lo = min(0, mu_lo)``: it may
   terminate, or go on anywhere in the feasible box ``[mu_lo, mu_hi]``); at a time-limit cut the whole of
-  ``mu(s', .)`` is unseen; at a terminal state nothing is left. ``H_t`` is the same with ``c_hi = max(0, mu_hi)``.
+  ``mu(s', .)`` is unseen (and may be 0, for a return cut at the same limit); at a terminal state nothing is
+  left. ``H_t`` is the same with ``c_hi = max(0, mu_hi)``.
   For every behaviour policy and every ``pi``, ``E[L_0] <= mu^pi <= E[H_0]`` (tree-backup needs no importance
   ratios, so this holds for stochastic ``pi`` and deterministic experts alike), and where ``pi`` follows the data
   to a terminal state ``L = H`` is the logged discounted sum itself.
@@ -101,6 +102,10 @@ def _row_bounds(split: TransitionTensors, tables: PolicyTables, cont: th.Tensor,
     # logged action, the recursion swaps Q's bound for the data's own continuation L_{t+1}
     value = tables.exp_phi + gamma * cont
     taken = split.phi_next + gamma * cont
+    # At a time-limit cut the data stop though the process may go on: both a truncated sum (nothing more, as a
+    # Monte-Carlo return cut at the same limit) and any continuation stay inside the bound
+    cut = (split.nonterminal * (1.0 - split.next_known)).bool().squeeze(1)
+    value[cut] = value[cut].clamp(max=0.0) if bool((cont <= 0).all()) else value[cut].clamp(min=0.0)
     return tree_backup_targets(split.phi, split.nonterminal, value, taken, tables.next_prob, gamma, 1.0, split.max_len)
 
 
