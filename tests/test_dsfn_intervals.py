@@ -10,6 +10,7 @@ from gymnasium import spaces
 
 from sb3_batchirl.data import DemonstrationBuffer
 from sb3_batchirl.dsfn import DSFN, LowSupportWarning
+from sb3_batchirl.irl.feature_expectations import expert_feature_expectations
 from tests.test_dsfn import onehot_features
 
 N_S, N_A, GAMMA, END = 4, 2, 0.9, 0.15  # END: chance that a step is terminal, whatever (s, a)
@@ -36,20 +37,22 @@ def true_mu(probs: np.ndarray) -> np.ndarray:
     return np.einsum("s,sa,sad->d", START, probs, mu_sa.reshape(N_S, N_A, -1))
 
 
-def expert_data(n_episodes: int, seed: int) -> DemonstrationBuffer:
-    """Episodes of the deterministic expert, each ended by a terminal step (chance END per step)."""
+def expert_data(n_episodes: int, seed: int, limit: int = 10_000) -> DemonstrationBuffer:
+    """Episodes of the deterministic expert, each ended by a terminal step (chance END per step) or cut by a time
+    limit of ``limit`` steps."""
     rng = np.random.default_rng(seed)
-    columns: dict[str, list] = {k: [] for k in ("obs", "act", "next", "term")}
+    columns: dict[str, list] = {k: [] for k in ("obs", "act", "next", "term", "cut")}
     for _ in range(n_episodes):
-        s, done = int(rng.choice(N_S, p=START)), False
+        s, done, t = int(rng.choice(N_S, p=START)), False, 0
         while not done:
             a, s_next, done = int(EXPERT[s]), int(rng.choice(N_S, p=P[s, EXPERT[s]])), bool(rng.random() < END)
-            for key, value in zip(columns, (s, a, s_next, done), strict=True):
+            t += 1
+            cut = not done and t == limit
+            for key, value in zip(columns, (s, a, s_next, done, cut), strict=True):
                 columns[key].append(value)
-            s = s_next
+            s, done = s_next, done or cut
     arrays = [np.array(columns[k]) for k in columns]
-    truncated = np.zeros(len(arrays[0]), dtype=bool)
-    return DemonstrationBuffer(spaces.Discrete(N_S), spaces.Discrete(N_A), *arrays, truncated, device="cpu")
+    return DemonstrationBuffer(spaces.Discrete(N_S), spaces.Discrete(N_A), *arrays, device="cpu")
 
 
 def eps_policy(eps: float) -> np.ndarray:
@@ -107,6 +110,20 @@ def test_identification_bounds_hold_for_policies_that_leave_the_data() -> None:
     assert np.all(np.subtract(*off.interval(0.9)[::-1]) > 10 * np.subtract(*on.interval(0.9)[::-1]))
     low, high = off.interval(0.9)
     assert np.all(off.feasible_low <= low) and np.all(high <= off.feasible_high)
+
+
+def test_a_time_limit_cut_bounds_both_the_cut_sum_and_the_continuing_one() -> None:
+    """Data cut at 3 steps: the bounds hold the sum that stops at the cut (what a Monte-Carlo return cut at the same
+    limit measures) and the closed form that goes on (what DSFN estimates); leaving at the cut lowers the support."""
+    buffer = expert_data(3000, seed=3, limit=3)
+    result = evaluate(eps_policy(0.0), buffer, min_support=0.0)
+    cut_sum = expert_feature_expectations(buffer, onehot_features(N_S, N_A), GAMMA)
+    assert np.all(result.start_low.mean(axis=0) <= cut_sum + 1e-6)
+    assert np.all(cut_sum <= result.start_high.mean(axis=0) + 1e-6)
+    low, high = result.interval(0.99)
+    assert np.all(low <= true_mu(eps_policy(0.0))) and np.all(true_mu(eps_policy(0.0)) <= high)
+    survive = (1.0 - END) ** 3  # reaching the cut: the data leave at step 3
+    assert result.support == pytest.approx(1.0 - survive * GAMMA**3, abs=0.02)
 
 
 def test_start_observations_off_the_data_are_not_covered_and_bad_levels_are_refused() -> None:
