@@ -45,6 +45,10 @@ def test_learn_records_every_iteration(model: BatchIRL) -> None:
         assert np.linalg.norm(row.weights) == pytest.approx(1.0, abs=1e-6)
         assert row.qp_status in ("optimal", "infeasible", "degenerate")
         assert 0.0 <= row.val_accuracy <= 1.0
+    for row in model.history:  # DSFN's support and nominal-90% interval for mu, per iteration
+        assert 0.0 <= row.extra["support"] <= 1.0
+        assert np.all(np.asarray(row.extra["mu_low_90"]) <= np.asarray(row.extra["mu_high_90"]))
+        assert len(row.extra["mu_low_90"]) == len(row.mu)
     best = max(model.history[1:], key=lambda r: (r.val_accuracy, -r.iteration))
     assert model.best_iteration == best.iteration
     np.testing.assert_array_equal(model.weights, best.weights)
