@@ -106,7 +106,10 @@ def _row_bounds(split: TransitionTensors, tables: PolicyTables, cont: th.Tensor,
     # Monte-Carlo return cut at the same limit) and any continuation stay inside the bound
     cut = (split.nonterminal * (1.0 - split.next_known)).bool().squeeze(1)
     value[cut] = value[cut].clamp(max=0.0) if bool((cont <= 0).all()) else value[cut].clamp(min=0.0)
-    return tree_backup_targets(split.phi, split.nonterminal, value, taken, tables.next_prob, gamma, 1.0, split.max_len)
+    # consume: the result is built in value's storage (on big data each (N, d) temporary is hundreds of MB)
+    return tree_backup_targets(
+        split.phi, split.nonterminal, value, taken, tables.next_prob, gamma, 1.0, split.max_len, consume=True
+    )
 
 
 def _at_start(
