@@ -40,7 +40,7 @@ LEVEL = 0.9
 
 def policy_set(model: Any, env_id: str) -> dict[str, tuple[Any, bool]]:
     """``name -> (policy, stochastic)`` in the order DSFN is warm-started through them."""
-    expert, n_actions = load_expert(env_id), model._train.n_actions
+    expert, n_actions = load_expert(env_id), model.action_space.n
     policies: dict[str, tuple[Any, bool]] = {"expert": (expert, False), "pi_0": (model.iterate_policy(0), False)}
     policies.update({f"iterate_{i}": (model.iterate_policy(i), False) for i in range(1, len(model.history))})
     policies.update({"eps0.1": (epsilon_greedy(expert, n_actions, 0.1), True)})
@@ -65,10 +65,10 @@ def run_case(env_id: str, n_trajectories: int, seed: int, args: argparse.Namespa
     options = {} if args.n_iterations is None else {"n_iterations": args.n_iterations}
     model = BatchIRL("MlpPolicy", demos, seed=seed, device="cpu", **options).learn()
     irl_seconds = time.perf_counter() - began
-    train, fm = model._train, model._feature_map
-    assert fm is not None  # learn() built it
+    train, fm, val = model.run_state.train, model.run_state.feature_map, model.run_state.val
+    assert train is not None and fm is not None and val is not None  # learn() made them
     starts = train.flat()["observations"][train.traj_starts]
-    dsfn = DSFN(train, fm, gamma=model.gamma, validation_buffer=model._val, seed=seed, device="cpu", **EXPERT_DATA_DSFN)
+    dsfn = DSFN(train, fm, gamma=model.gamma, validation_buffer=val, seed=seed, device="cpu", **EXPERT_DATA_DSFN)
     rows = []
     for name, (policy, stochastic) in policy_set(model, env_id).items():
         with warnings.catch_warnings(record=True) as caught:

@@ -70,14 +70,17 @@ def evaluate(probs: np.ndarray, buffer: DemonstrationBuffer, **kwargs):
     )
 
 
-def test_intervals_cover_the_closed_form_at_the_nominal_rate() -> None:
+@pytest.mark.parametrize(
+    ("n_sets", "tolerance"), [(80, 0.1), pytest.param(300, 0.05, marks=pytest.mark.slow)], ids=["quick", "full"]
+)
+def test_intervals_cover_the_closed_form_at_the_nominal_rate(n_sets: int, tolerance: float) -> None:
     """The data's own policy on fresh data sets: every miss is sampling error, and coverage is the nominal rate
-    within its own sampling error (300 data sets x 6 coordinates, correlated within a data set)."""
+    within its own sampling error (``n_sets`` data sets x 6 coordinates, correlated within a data set)."""
     truth, levels = true_mu(eps_policy(0.0)), (0.5, 0.9)
     hits: dict[float, list[np.ndarray]] = {level: [] for level in levels}
     with warnings.catch_warnings():
         warnings.simplefilter("error", LowSupportWarning)  # the data's own policy is on the data throughout
-        for seed in range(300):
+        for seed in range(n_sets):
             result = evaluate(eps_policy(0.0), expert_data(25, seed))
             np.testing.assert_allclose(result.start_low, result.start_high, atol=1e-5)  # all seen: nothing to bound
             for level in levels:
@@ -86,8 +89,8 @@ def test_intervals_cover_the_closed_form_at_the_nominal_rate() -> None:
     assert result.support == 1.0
     for level in levels:
         coverage = np.mean(hits[level])
-        assert abs(coverage - level) <= 0.05, (level, coverage)
-        assert np.all(np.mean(hits[level], axis=0) >= level - 0.1)  # every coordinate, not only the pool
+        assert abs(coverage - level) <= tolerance, (level, coverage)
+        assert np.all(np.mean(hits[level], axis=0) >= level - 2 * tolerance)  # every coordinate, not only the pool
 
 
 def test_identification_bounds_hold_for_policies_that_leave_the_data() -> None:
