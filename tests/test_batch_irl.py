@@ -134,7 +134,8 @@ def test_run_state_estimator_and_self_described_features(
         assert extras == {("off_support_mass",)} and {row.estimator_steps for row in model.history} == {0}
         assert run.estimator.training_state() == {}
     else:
-        assert extras == {("off_support_mass", "val_td_error")} and model.history[1].estimator_steps > 0
+        dsfn_keys = ("mu_high_90", "mu_low_90", "off_support_mass", "support", "val_td_error")
+        assert extras == {dsfn_keys} and model.history[1].estimator_steps > 0
     model.save(tmp_path / "v2.zip")
     with zipfile.ZipFile(tmp_path / "v2.zip") as archive:
         header = json.loads(archive.read("header.json"))
