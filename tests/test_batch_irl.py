@@ -101,7 +101,8 @@ def test_save_load_round_trip(model: BatchIRL, tmp_path: Path) -> None:
     out = subprocess.run(
         [sys.executable, "-c", code, str(tmp_path / "obs.npy")], capture_output=True, text=True, check=True
     )
-    assert out.stdout.strip() == "".join(map(str, model.predict(obs)[0]))
+    # verbose=1 (the default) makes SB3 print the device first; the actions are the last line.
+    assert out.stdout.strip().splitlines()[-1] == "".join(map(str, model.predict(obs)[0]))
 
 
 def _as_version_1(src: Path, dst: Path) -> None:
