@@ -49,6 +49,10 @@ def test_learn_records_every_iteration(model: BatchIRL) -> None:
         assert np.linalg.norm(row.weights) == pytest.approx(1.0, abs=1e-6)
         assert row.qp_status in ("optimal", "infeasible", "degenerate")
         assert 0.0 <= row.val_accuracy <= 1.0
+    for row in model.history:  # DSFN's support and nominal-90% interval for mu, per iteration
+        assert 0.0 <= row.extra["support"] <= 1.0
+        assert np.all(np.asarray(row.extra["mu_low_90"]) <= np.asarray(row.extra["mu_high_90"]))
+        assert len(row.extra["mu_low_90"]) == len(row.mu)
     best = max(model.history[1:], key=lambda r: (r.val_accuracy, -r.iteration))
     assert model.best_iteration == best.iteration
     np.testing.assert_array_equal(model.weights, best.weights)
@@ -97,7 +101,8 @@ def test_save_load_round_trip(model: BatchIRL, tmp_path: Path) -> None:
     out = subprocess.run(
         [sys.executable, "-c", code, str(tmp_path / "obs.npy")], capture_output=True, text=True, check=True
     )
-    assert out.stdout.strip() == "".join(map(str, model.predict(obs)[0]))
+    # verbose=1 (the default) makes SB3 print the device first; the actions are the last line.
+    assert out.stdout.strip().splitlines()[-1] == "".join(map(str, model.predict(obs)[0]))
 
 
 def _as_version_1(src: Path, dst: Path) -> None:
@@ -130,7 +135,8 @@ def test_run_state_estimator_and_self_described_features(
         assert extras == {("off_support_mass",)} and {row.estimator_steps for row in model.history} == {0}
         assert run.estimator.training_state() == {}
     else:
-        assert extras == {("off_support_mass", "val_td_error")} and model.history[1].estimator_steps > 0
+        dsfn_keys = ("mu_high_90", "mu_low_90", "off_support_mass", "support", "val_td_error")
+        assert extras == {dsfn_keys} and model.history[1].estimator_steps > 0
     model.save(tmp_path / "v2.zip")
     with zipfile.ZipFile(tmp_path / "v2.zip") as archive:
         header = json.loads(archive.read("header.json"))

@@ -29,6 +29,7 @@ from sb3_batchirl.common import progress
 from sb3_batchirl.common.policies import action_probabilities
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.data.validation import check_splittable
+from sb3_batchirl.dsfn.result import DSFNResult
 from sb3_batchirl.features.handmade import check_handmade_env
 from sb3_batchirl.irl import checkpoint as ckpt
 from sb3_batchirl.irl.estimators import ESTIMATORS, FEATURES, make_estimator, make_feature_map, resolve_demonstrations
@@ -400,8 +401,11 @@ class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
         flat = val.flat()
         probs = action_probabilities(policy, flat["observations"], val.n_actions)
         accuracy = float(np.mean(probs.argmax(axis=1) == flat["actions"]))
-        extra = {} if td_error is None else {"val_td_error": float(td_error)}
+        extra: dict[str, Any] = {} if td_error is None else {"val_td_error": float(td_error)}
         extra["off_support_mass"] = float(result.off_support_mass)
+        if isinstance(result, DSFNResult):  # its support and nominal-90% interval (see sb3_batchirl.dsfn.intervals)
+            extra["support"] = result.support
+            extra["mu_low_90"], extra["mu_high_90"] = (bound.tolist() for bound in result.interval(0.9))
         return IRLIteration(
             iteration=i,
             policy="TRIL" if i == 0 else "OfflineDDQN",
