@@ -28,12 +28,14 @@ class RewardFn(Protocol):
 
 
 class LearnedReward:
-    """``R_w(s, a) = w . phi(s, a)`` with a fixed feature map (the IRL output).
+    """``R(s, a) = (w . phi(s, a) - shift) / scale`` with a fixed feature map (the IRL output).
 
     :param feature_map: ``phi(s, a)``
     :param weights: (d,) reward weights ``w``
     :param observation_space: the space observations come from (for preprocessing)
     :param device: where ``phi`` is computed
+    :param shift: subtracted from ``w . phi`` (0: the raw reward)
+    :param scale: then divides it (> 0, so the ranking of any two policies is that of the raw reward)
     """
 
     def __init__(
@@ -42,10 +44,15 @@ class LearnedReward:
         weights: np.ndarray,
         observation_space: spaces.Space,
         device: th.device | str = "cpu",
+        shift: float = 0.0,
+        scale: float = 1.0,
     ) -> None:
         w = np.asarray(weights, dtype=np.float64)
         if w.shape != (feature_map.dim,) or not np.all(np.isfinite(w)):
             raise ValueError(f"weights must be {feature_map.dim} finite numbers, got shape {w.shape}")
+        if not (np.isfinite(shift) and np.isfinite(scale) and scale > 0):
+            raise ValueError(f"shift must be finite and scale finite and > 0, got {shift}, {scale}")
+        self.shift, self.scale = float(shift), float(scale)
         self.feature_map = feature_map
         self.weights = w
         self.observation_space = observation_space
@@ -61,13 +68,15 @@ class LearnedReward:
         if acts.numel() and (acts.min() < 0 or acts.max() >= self.feature_map.n_actions):
             raise ValueError(f"actions must be in [0, {self.feature_map.n_actions})")
         with th.no_grad():
-            return (self.feature_map(obs, acts) @ self._w).cpu().numpy().astype(np.float32)
+            raw = (self.feature_map(obs, acts) @ self._w).cpu().numpy().astype(np.float64)
+        return ((raw - self.shift) / self.scale).astype(np.float32)
 
     def all_actions(self, observations: np.ndarray) -> np.ndarray:
         """Rewards of every action: (B, n_actions)."""
         obs = obs_array_to_tensor(np.asarray(observations), self.observation_space, self.device)
         with th.no_grad():
-            return (self.feature_map.all_actions(obs) @ self._w).cpu().numpy().astype(np.float32)
+            raw = (self.feature_map.all_actions(obs) @ self._w).cpu().numpy().astype(np.float64)
+        return ((raw - self.shift) / self.scale).astype(np.float32)
 
 
 class LearnedRewardWrapper(gym.Wrapper):

@@ -14,6 +14,8 @@ from __future__ import annotations
 import copy
 import os
 import time
+import warnings
+from collections.abc import Sequence
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -25,20 +27,25 @@ from stable_baselines3.common.utils import configure_logger
 
 from sb3_batchirl.base_class import OfflineLearnMixin, check_discrete_actions, decode_policy_kwargs
 from sb3_batchirl.common.policies import action_probabilities
+from sb3_batchirl.common.save_util import ModelFileError
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.features import StateActionFeatures
 from sb3_batchirl.irl import checkpoint as ckpt
+from sb3_batchirl.irl import contrast as ctr
 from sb3_batchirl.irl.estimators import ESTIMATORS, FEATURES, make_estimator, make_feature_map, resolve_demonstrations
 from sb3_batchirl.irl.feature_expectations import expert_feature_expectations
 from sb3_batchirl.irl.max_margin import MarginSolution, max_margin_weights, projection_step
 from sb3_batchirl.irl.records import IRLIteration, distance
+from sb3_batchirl.irl.reward_transform import fit_reward_transform
 from sb3_batchirl.offline_dqn.offline_dqn import OfflineDDQN
 from sb3_batchirl.offline_dqn.policies import DEFAULT_BCQ_THRESHOLD, OfflineQPolicy
 from sb3_batchirl.rewards import LearnedReward
 from sb3_batchirl.tril.tril import TRIL
 
 SelfBatchIRL = TypeVar("SelfBatchIRL", bound="BatchIRL")
-WEIGHT_METHODS = ("max_margin", "projection")
+WEIGHT_METHODS = ("max_margin", "projection", "discriminator")
+DEFAULT_WEIGHT_METHOD = "discriminator"  # chosen by benchmarks/reward_ranking.py (see its results)
+BATCHIRL_FILE_VERSION = 2  # 2: contrast settings, reward_transform, pi_0 as a candidate (best_iteration may be 0)
 _ESTIMATOR_NAMES = {"dsfn": "DSFN", "lstd_mu": "LSTD-mu"}  # component names in NaN/inf errors
 
 
@@ -62,6 +69,17 @@ def _check_choices_and_tolerances(
             raise ValueError(f"{name} must be >= 0, got {value}")
 
 
+def _check_contrast_choice(weight_method: str, contrast: Any, contrast_kwargs: Any) -> tuple[Any, ...] | None:
+    """The checked contrast entries; refuse combinations that would silently ignore them or need them."""
+    checked = ctr.check_contrast(contrast, allow_saved_users=True)
+    ctr.ContrastSettings.from_kwargs(contrast_kwargs)
+    if weight_method == "discriminator" and checked is None:
+        raise ValueError("weight_method='discriminator' needs contrast policies: pass contrast=[...], not None")
+    if weight_method == "projection" and checked is not None:
+        raise ValueError("weight_method='projection' does not use contrast policies: pass contrast=None")
+    return checked
+
+
 class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
     """Truly batch apprenticeship learning: a reward ``R_w = w . phi(s, a)`` and its policy, from demonstrations only.
 
@@ -80,7 +98,15 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
     :param delta: stop when the validation action error of ``pi_i`` is below ``delta``
     :param accuracy_change_tol: stop when validation accuracy changes by less than this fraction between two
         consecutive IRL policies (paper: 5%); 0 disables the rule
-    :param weight_method: ``"max_margin"`` (the QP over all earlier policies) or ``"projection"`` (Abbeel & Ng)
+    :param weight_method: ``"discriminator"`` (a logistic regression on ``phi(s, a)``, the expert against the
+        contrast roll-outs, so ``R_w`` stays linear in ``phi``), ``"max_margin"`` (the QP over all earlier
+        policies, plus a constraint per contrast policy when ``contrast`` is set) or ``"projection"`` (Abbeel &
+        Ng; no contrast). None (default): ``DEFAULT_WEIGHT_METHOD`` with contrast, ``"max_margin"`` without
+    :param contrast: contrast policies rolled out in a dynamics ensemble fitted on the demonstrations
+        (:mod:`sb3_batchirl.irl.contrast`): ``"random"``, ``"pi0:EPS"`` (TRIL's ``pi_0`` with a share ``EPS`` of
+        uniform random actions) or any policy object; None is the paper's loop (``weight_method="max_margin"``)
+    :param contrast_kwargs: :class:`~sb3_batchirl.irl.contrast.ContrastSettings` (horizon, starts, ensemble size,
+        stopping quantile, discriminator L2)
     :param estimator: ``"dsfn"`` (the paper) or ``"lstd_mu"`` (the LSTD-mu baseline in the same loop)
     :param features: ``"tril"`` (the paper) or ``"handmade"`` (the paper's baseline features for the env)
     :param solver_steps: gradient steps of the offline Double DQN per iteration (warm-started across iterations)
@@ -114,7 +140,9 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         epsilon: float = 0.1,
         delta: float = 0.0,
         accuracy_change_tol: float = 0.05,
-        weight_method: str = "max_margin",
+        weight_method: str | None = None,
+        contrast: Sequence[Any] | None = ctr.DEFAULT_CONTRAST,
+        contrast_kwargs: dict[str, Any] | None = None,
         estimator: str = "dsfn",
         features: str = "tril",
         solver_steps: int = 3000,
@@ -129,7 +157,11 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         checkpoint_path: str | os.PathLike[str] | None = None,
         _init_setup_model: bool = True,
     ) -> None:
+        if weight_method is None:  # the default: the discriminator with contrast, the paper's QP without
+            weight_method = "max_margin" if contrast is None else DEFAULT_WEIGHT_METHOD
         _check_choices_and_tolerances(policy, weight_method, estimator, features, epsilon, delta, accuracy_change_tol)
+        self.contrast = _check_contrast_choice(weight_method, contrast, contrast_kwargs)
+        self.contrast_kwargs = dict(contrast_kwargs or {})
         if not 0.0 < validation_fraction < 1.0 or not 0.0 <= gamma < 1.0 or n_iterations < 1 or solver_steps < 1:
             raise ValueError("need 0 < validation_fraction < 1, 0 <= gamma < 1, n_iterations >= 1, solver_steps >= 1")
         super().__init__(
@@ -161,6 +193,8 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         self.tril: TRIL | None = None
         self.mu_expert: np.ndarray | None = None
         self._feature_map: StateActionFeatures | None = None
+        self.reward_transform: dict[str, Any] | None = None
+        self.contrast_rollouts: list[ctr.ContrastRollouts] = []  # the last learn()'s (not saved)
         self.checkpoint_path = checkpoint_path
         self._writer = ckpt.CheckpointWriter(None, seeded=True)
         if _init_setup_model:
@@ -184,20 +218,61 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         self.policy = policy.to(self.device)  # type: ignore[assignment]
 
     @property
-    def weights(self) -> np.ndarray:
-        """Reward weights ``w`` of the chosen iterate."""
-        if self.best_iteration is None:
+    def reward_iteration(self) -> int:
+        """The IRL iteration whose ``w`` is the reward: the best by validation accuracy among ``i >= 1`` (the
+        shipped policy, ``best_iteration``, may be TRIL's ``pi_0``, which has no reward of its own)."""
+        candidates = [row for row in self.history if row.iteration >= 1 and row.weights is not None]
+        if self.best_iteration is None or not candidates:
             raise RuntimeError("BatchIRL has not learned a reward yet: call learn() first")
-        row = self.history[self.best_iteration]
+        return max(candidates, key=lambda row: (row.val_accuracy, -row.iteration)).iteration
+
+    @property
+    def weights(self) -> np.ndarray:
+        """Reward weights ``w`` (unit norm) of :attr:`reward_iteration`."""
+        row = self.history[self.reward_iteration]
         assert row.weights is not None
         return np.asarray(row.weights)
 
     @property
     def learned_reward(self) -> LearnedReward:
-        """``R_w(s, a) = w . phi(s, a)`` of the chosen iterate: a batched numpy callable ``(obs, actions)``."""
+        """The reward to train on: ``(w . phi(s, a) - shift) / scale``, a batched numpy callable ``(obs, actions)``.
+
+        ``scale`` is the std of ``w . phi`` on the demonstrations; ``shift`` follows the sign rule of
+        :mod:`sb3_batchirl.irl.reward_transform`: when most demonstrations end by termination the reward is
+        <= 0 on every demonstration step (a cost), otherwise >= 0 (the expert keeps going). Both are in
+        :attr:`reward_transform`; neither changes which policy the reward prefers. :attr:`learned_reward_raw`
+        is the untransformed ``w . phi``. A model file from before the transform (sb3_batchirl < 0.2) gives the
+        raw reward, with a warning.
+        """
+        if self.reward_transform is None:
+            warnings.warn("this BatchIRL model has no reward transform (an older file): the raw w . phi", stacklevel=2)
+            return self.learned_reward_raw
+        shift, scale = self.reward_transform["shift"], self.reward_transform["scale"]
+        return LearnedReward(
+            self._checked_feature_map(), self.weights, self.observation_space, self.device, shift, scale
+        )
+
+    @property
+    def learned_reward_raw(self) -> LearnedReward:
+        """``R_w(s, a) = w . phi(s, a)`` exactly as the weight step found it (no standardisation, no sign rule)."""
+        return LearnedReward(self._checked_feature_map(), self.weights, self.observation_space, device=self.device)
+
+    def _checked_feature_map(self) -> StateActionFeatures:
         if self._feature_map is None:
             raise RuntimeError("BatchIRL has no feature map yet: call learn() first")
-        return LearnedReward(self._feature_map, self.weights, self.observation_space, device=self.device)
+        return self._feature_map
+
+    def predict(
+        self,
+        observation: Any,
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """The shipped policy's action: the chosen IRL iterate's, or TRIL's ``pi_0`` when it was chosen."""
+        if self.best_iteration == 0 and self.tril is not None:
+            return self.tril.policy.predict(observation, state, episode_start, deterministic)
+        return self.policy.predict(observation, state, episode_start, deterministic)
 
     def iterate_policy(self, iteration: int) -> BasePolicy:
         """The policy of one IRL iteration (0 is TRIL's ``pi_0``), usable with ``evaluate_policy``."""
@@ -282,6 +357,7 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         if resume is not None and resume.stage == "tril":
             resume.restore_components(self)  # the global RNGs as they were right after TRIL
         fm = self._feature_map or make_feature_map(self.features, self.tril, train, self.observation_space, self.seed)
+        self._contrast_gaps, self._discriminator_w = self._contrast_step(train, val, fm)
         # Step 1: mu_E, discounted per trajectory from its own start
         self.mu_expert = expert_feature_expectations(train, fm, self.gamma)
         if not np.all(np.isfinite(self.mu_expert)):
@@ -338,11 +414,38 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
             }
         )
 
+    def _contrast_step(
+        self, train: DemonstrationBuffer, val: DemonstrationBuffer, fm: StateActionFeatures
+    ) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """Roll the contrast policies out in a fitted ensemble: the QP's rows or the discriminator's ``w``.
+
+        Private generators only (the global RNGs are untouched), so a resumed run rebuilds exactly this."""
+        self.contrast_rollouts = []
+        if self.contrast is None:
+            return None, None
+        settings = ctr.ContrastSettings.from_kwargs(self.contrast_kwargs)
+        assert self.tril is not None
+        with ckpt.guard(0, "contrast", self._writer):
+            ctr.check_contrast(self.contrast)  # a file's "user:NAME" placeholder cannot be learned from
+            rollouts = ctr.rollout_contrast(self.contrast, train, val, self.tril.policy, settings, self.seed)
+        self.contrast_rollouts = rollouts
+        if self.weight_method == "discriminator":
+            w, _ = ctr.discriminator_weights(rollouts, train, fm, settings.discriminator_l2)
+            return None, w
+        return ctr.contrast_gaps(rollouts, train, fm, self.gamma, settings.horizon), None
+
     def _weights(self) -> MarginSolution:
         mus = np.array([row.mu for row in self.history])
         assert self.mu_expert is not None
         if self.weight_method == "max_margin":
-            solution = max_margin_weights(self.mu_expert, mus)
+            solution = max_margin_weights(self.mu_expert, mus, contrast_gaps=self._contrast_gaps)
+        elif self.weight_method == "discriminator":
+            assert self._discriminator_w is not None
+            w = self._discriminator_w  # expert against contrast: the same w every iteration
+            message = "discriminator; margin over the iterates"
+            solution = MarginSolution(
+                w=w, margin=float(np.min((self.mu_expert - mus) @ w)), status="optimal", message=message
+            )
         else:
             mu_bar = None
             for mu in mus:  # Abbeel & Ng's projection: replay the projections over the policies so far
@@ -406,13 +509,17 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         return False
 
     def _select_best(self) -> None:
-        candidates = [row for row in self.history if row.iteration >= 1]
-        if not candidates:
+        """Ship the best policy by validation accuracy, TRIL's ``pi_0`` included (chosen only when strictly
+        better, so BatchIRL never ships a policy its own criterion ranks below TRIL's), and fit the reward's
+        transform to the training demonstrations."""
+        if len(self.history) < 2:
             return
-        best = max(candidates, key=lambda row: (row.val_accuracy, -row.iteration))
+        best = max(self.history, key=lambda row: (row.val_accuracy, row.iteration >= 1, -row.iteration))
         self.best_iteration = best.iteration
-        self.policy.load_state_dict(self.iterate_states[best.iteration - 1])
+        solver_iterate = best.iteration if best.iteration >= 1 else self.reward_iteration
+        self.policy.load_state_dict(self.iterate_states[solver_iterate - 1])
         self.policy.set_training_mode(False)
+        self.reward_transform = fit_reward_transform(self.learned_reward_raw, self._train)
 
     # ----- files ----------------------------------------------------------------------------------
     def _hyperparameters(self) -> dict[str, Any]:
@@ -425,6 +532,8 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
             "delta",
             "accuracy_change_tol",
             "weight_method",
+            "contrast",
+            "contrast_kwargs",
             "estimator",
             "features",
             "solver_steps",
@@ -435,7 +544,9 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
             "verbose",
             "seed",
         )
-        return {name: getattr(self, name) for name in names}
+        hyper = {name: getattr(self, name) for name in names}
+        hyper["contrast"] = ctr.contrast_names(self.contrast)  # a user policy is saved by name only
+        return hyper
 
     def _extra_header(self) -> dict[str, Any]:
         tril_header = None if self.tril is None else self.tril.archive_parts()[0]
@@ -445,6 +556,8 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
             "mu_expert": None if self.mu_expert is None else self.mu_expert.tolist(),
             "tril": tril_header,
             "env_id": None if self.buffer is None else self.buffer.env_id,
+            "batchirl_version": BATCHIRL_FILE_VERSION,
+            "reward_transform": self.reward_transform,
         }
 
     def _extra_tensor_state(self) -> dict[str, Any]:
@@ -457,5 +570,12 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
 
     def _restore_state(self, header: dict[str, Any], tensors: dict[str, Any], path: Any) -> None:
         with ckpt.bad_file_errors(str(path), "inconsistent BatchIRL file"):  # crafted JSON: a bad file, not a crash
+            version = header.get("batchirl_version", 1)
+            if not isinstance(version, int) or isinstance(version, bool) or version > BATCHIRL_FILE_VERSION:
+                raise ModelFileError(
+                    f"{path}: BatchIRL file v{version!r} is newer than this sb3_batchirl reads; upgrade"
+                )
+            if "contrast" not in header["hyperparameters"]:  # v1 files were trained by the paper's loop
+                self.contrast, self.contrast_kwargs = None, {}
             super()._restore_state(header, tensors, path)
             ckpt.restore_model_file(self, header, tensors, str(path))

@@ -36,6 +36,7 @@ from sb3_batchirl.common.save_util import ModelFileError, load_archive, save_arc
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.irl.estimators import rebuild_feature_map
 from sb3_batchirl.irl.records import IRLIteration
+from sb3_batchirl.irl.reward_transform import parse_reward_transform
 from sb3_batchirl.tril.tril import TRIL
 
 if TYPE_CHECKING:
@@ -181,9 +182,11 @@ def restore_model_file(model: BatchIRL, header: dict[str, Any], tensors: dict[st
     """Put what ``BatchIRL.save`` adds to a model file back into ``model``, checked; wrap in :func:`bad_file_errors`."""
     model.history = parse_history(header["history"])
     best = header["best_iteration"]
-    if best is not None and not (_is_int(best) and 1 <= best < len(model.history)):
-        raise ValueError(f"best_iteration {best!r} is not an IRL iteration of the history")
+    first = 0 if header.get("batchirl_version", 1) >= 2 else 1  # from v2, TRIL's pi_0 (0) may be the chosen policy
+    if best is not None and not (_is_int(best) and first <= best < len(model.history) and len(model.history) > 1):
+        raise ValueError(f"best_iteration {best!r} is not an iteration of the history")
     model.best_iteration = best
+    model.reward_transform = parse_reward_transform(header.get("reward_transform"))
     model.mu_expert = None if header["mu_expert"] is None else np.asarray(header["mu_expert"], dtype=np.float64)
     model.iterate_states = [tensors[f"iterate_{i}"] for i in range(1, len(model.history))]
     if header["tril"] is not None:

@@ -230,18 +230,27 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / norm if norm > 0.0 else np.zeros_like(v)
 
 
-def max_margin_weights(mu_expert: ArrayLike, mu_policies: ArrayLike, solver: str = "osqp") -> MarginSolution:
+def max_margin_weights(
+    mu_expert: ArrayLike, mu_policies: ArrayLike, solver: str = "osqp", contrast_gaps: ArrayLike | None = None
+) -> MarginSolution:
     """Max-margin IRL step: unit reward weights that best separate the expert from earlier policies.
 
     :param mu_expert: expert feature expectations ``mu_E`` of shape ``(d,)``.
     :param mu_policies: feature expectations of earlier policies, shape ``(k, d)`` or a list of ``(d,)`` vectors.
     :param solver: qpsolvers backend name.
+    :param contrast_gaps: further constraint rows ``mu_E - mu_c`` of contrast policies, shape ``(m, d)``
+        (:func:`sb3_batchirl.irl.contrast.contrast_gaps`); they join the iterates' ``w . (mu_E - mu_j) >= 1``
+        as ``w . (mu_E - mu_c) >= 1``, and the margin is the smallest over both.
     :return: a :class:`MarginSolution`; infeasible or degenerate problems are reported, never raised.
     """
     mu_e = _as_vector(mu_expert, "mu_expert")
     mus = _as_matrix(mu_policies, "mu_policies", dim=mu_e.size)
     _check_solver(solver)
     diffs = mu_e[None, :] - mus
+    if contrast_gaps is not None:
+        gaps = _as_matrix(contrast_gaps, "contrast_gaps", dim=mu_e.size)
+        diffs = np.concatenate([diffs, gaps])
+        mus = np.concatenate([mus, mu_e[None, :] - gaps])  # the contrast's mu, for the degeneracy test's scale
     scale = float(np.max(np.linalg.norm(diffs, axis=1)))
     # Relative test: feature expectations are averages of O(1) features, so differences at round-off level vanish.
     if scale <= _REL_TOL * max(float(np.max(np.abs(mu_e))), float(np.max(np.abs(mus)))):

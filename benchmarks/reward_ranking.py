@@ -1,0 +1,176 @@
+"""Does the learned reward rank the expert first? Mean ``learned_reward`` per step of simulator roll-outs.
+
+For each env, number of bundled demonstrations, seed and configuration: train BatchIRL, then roll out on the
+simulator the bundled expert, the expert with 30% uniform random actions and a uniform random policy, and report
+the mean ``model.learned_reward`` per step of each (all steps of all episodes pooled) and whether
+expert > expert-30% > random. The simulator is used only to evaluate. Rows are appended to
+``benchmarks/results/reward_ranking/runs.csv`` as each model finishes; a rerun skips rows already there (resumable).
+
+    python -m benchmarks.reward_ranking --configs default paper --seeds 0 1 2
+    python -m benchmarks.reward_ranking --cost   # wall time of a default CartPole 10-demo run vs contrast=None
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+
+from sb3_batchirl import BatchIRL
+from sb3_batchirl.data.bundled import load_demonstrations
+from sb3_batchirl.data.experts import load_expert
+
+RESULTS = Path(__file__).resolve().parent / "results" / "reward_ranking"
+ENVS = ("CartPole-v1", "MountainCar-v0", "Acrobot-v1")
+#: Named BatchIRL configurations: the new defaults, the paper's loop, and the QP with contrast constraints.
+CONFIGS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "paper": {"contrast": None},
+    "max_margin_contrast": {"weight_method": "max_margin"},
+}
+POLICIES = ("expert", "expert_eps0.3", "random")
+FIELDS = [
+    "env",
+    "n_trajectories",
+    "seed",
+    "config",
+    "weight_method",
+    "reward_expert",
+    "reward_expert_eps0.3",
+    "reward_random",
+    "ranked",
+    "expert_gt_random",
+    "best_iteration",
+    "iterations",
+    "train_seconds",
+    "finished_at",
+]
+
+
+def rollout_rewards(model: BatchIRL, env_id: str, policy: str, episodes: int, seed: int) -> float:
+    """Mean ``model.learned_reward`` per step over ``episodes`` simulator episodes of ``policy``."""
+    env = gym.make(env_id)
+    expert = load_expert(env_id)
+    rng = np.random.default_rng(seed)
+    obs_rows, act_rows = [], []
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=seed * 1000 + episode)
+        done = False
+        while not done:
+            eps = {"expert": 0.0, "expert_eps0.3": 0.3, "random": 1.0}[policy]
+            if rng.random() < eps:
+                action = int(rng.integers(env.action_space.n))  # type: ignore[attr-defined]
+            else:
+                action = int(expert.predict(obs, deterministic=True)[0])
+            obs_rows.append(obs)
+            act_rows.append(action)
+            obs, _, terminated, truncated, _ = env.step(action)
+            done = terminated or truncated
+    return float(np.mean(model.learned_reward(np.array(obs_rows), np.array(act_rows))))
+
+
+def run_one(env_id: str, n_trajectories: int, seed: int, config: str, episodes: int) -> dict[str, Any]:
+    """Train one model and score the three policies under its learned reward."""
+    th.set_num_threads(1)
+    demos = load_demonstrations(env_id, n_trajectories=n_trajectories, seed=seed)
+    began = time.perf_counter()
+    model = BatchIRL("MlpPolicy", demos, seed=seed, device="cpu", **CONFIGS[config]).learn()
+    seconds = time.perf_counter() - began
+    rewards = {p: rollout_rewards(model, env_id, p, episodes, seed) for p in POLICIES}
+    return {
+        "env": env_id,
+        "n_trajectories": n_trajectories,
+        "seed": seed,
+        "config": config,
+        "weight_method": model.weight_method,
+        **{f"reward_{p}": rewards[p] for p in POLICIES},
+        "ranked": rewards["expert"] > rewards["expert_eps0.3"] > rewards["random"],
+        "expert_gt_random": rewards["expert"] > rewards["random"],
+        "best_iteration": model.best_iteration,
+        "iterations": len(model.history) - 1,
+        "train_seconds": seconds,
+        "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
+
+
+def _done(path: Path) -> set[tuple[str, int, int, str]]:
+    if not path.is_file():
+        return set()
+    with path.open() as handle:
+        return {(r["env"], int(r["n_trajectories"]), int(r["seed"]), r["config"]) for r in csv.DictReader(handle)}
+
+
+def summarise(path: Path) -> dict[str, Any]:
+    """Per configuration: how many models rank expert > expert-30% > random, and expert > random."""
+    with path.open() as handle:
+        rows = list(csv.DictReader(handle))
+    summary: dict[str, Any] = {}
+    for config in sorted({r["config"] for r in rows}):
+        mine = [r for r in rows if r["config"] == config]
+        summary[config] = {
+            "models": len(mine),
+            "ranked": sum(r["ranked"] == "True" for r in mine),
+            "expert_gt_random": sum(r["expert_gt_random"] == "True" for r in mine),
+        }
+    return summary
+
+
+def cost(seed: int = 0) -> dict[str, Any]:
+    """Wall time of a default CartPole 10-demonstration run against ``contrast=None``, in one process."""
+    th.set_num_threads(1)
+    demos = load_demonstrations("CartPole-v1", n_trajectories=10, seed=seed)
+    times = {}
+    for config in ("paper", "default", "paper", "default"):  # interleaved, twice: load drifts on a shared machine
+        began = time.perf_counter()
+        BatchIRL("MlpPolicy", demos, seed=seed, device="cpu", **CONFIGS[config]).learn()
+        times.setdefault(config, []).append(time.perf_counter() - began)
+    ratio = float(np.mean(times["default"]) / np.mean(times["paper"]))
+    return {"seconds": times, "ratio_default_over_paper": ratio, "bar": 1.5}
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--envs", nargs="+", default=list(ENVS))
+    parser.add_argument("--n-trajectories", nargs="+", type=int, default=[10, 100])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
+    parser.add_argument("--configs", nargs="+", default=["default", "paper"], choices=list(CONFIGS))
+    parser.add_argument("--episodes", type=int, default=10, help="simulator episodes per policy")
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--cost", action="store_true", help="measure the wall-time ratio only")
+    args = parser.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    if args.cost:
+        result = cost()
+        (args.out / "cost.json").write_text(json.dumps(result, indent=2) + "\n")
+        print(json.dumps(result))
+        return
+    path = args.out / "runs.csv"
+    done = _done(path)
+    for seed in args.seeds:  # seed-major: every cell gets its first seeds before any gets its last
+        for env_id in args.envs:
+            for n in args.n_trajectories:
+                for config in args.configs:
+                    if (env_id, n, seed, config) in done:
+                        continue
+                    row = run_one(env_id, n, seed, config, args.episodes)
+                    new = not path.is_file()
+                    with path.open("a", newline="") as handle:
+                        writer = csv.DictWriter(handle, fieldnames=FIELDS)
+                        if new:
+                            writer.writeheader()
+                        writer.writerow(row)
+                    print(json.dumps(row), flush=True)
+    summary = summarise(path)
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(json.dumps(summary))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,323 @@
+"""Contrast policies rolled out in a learned model, and the two weight steps that use them.
+
+Max-margin IRL against near-expert iterates alone never sees where the data do not go, so nothing makes ``R_w``
+low there (Abbeel & Ng's loop started from a random policy; a TRIL warm start removes that contrast). Without the
+simulator we restore it: contrast policies (uniform random, ``pi_0`` with a share ``eps`` of random actions, or any
+policy a user gives) are rolled out for a few steps from data states in a dynamics ensemble fitted on the
+demonstrations (:mod:`sb3_batchirl.dynamics`), stopping where the ensemble disagrees more than it does on held-out
+demonstrations (pessimism, as MOPO and CLARE). Their roll-outs feed either
+
+* :func:`contrast_gaps`: rows ``mu_E - mu_c`` for the max-margin QP, beside the iterates' constraints, or
+* :func:`discriminator_weights`: a logistic regression on ``phi(s, a)``, expert against contrast, whose weights are
+  a reward still linear in ``phi``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+
+from sb3_batchirl.common.policies import action_probabilities
+from sb3_batchirl.common.preprocessing import obs_array_to_tensor
+from sb3_batchirl.data.buffer import DemonstrationBuffer
+from sb3_batchirl.dynamics.ensemble import DynamicsModel, fit_dynamics
+from sb3_batchirl.features import StateActionFeatures
+
+__all__ = [
+    "DEFAULT_CONTRAST",
+    "ContrastRollouts",
+    "ContrastSettings",
+    "check_contrast",
+    "contrast_gaps",
+    "discriminator_weights",
+    "rollout_contrast",
+]
+
+#: Uniform random and ``pi_0`` with half and a quarter of its actions random (the prototype's contrast).
+DEFAULT_CONTRAST: tuple[str, ...] = ("random", "pi0:0.5", "pi0:0.25")
+
+
+@dataclass(frozen=True)
+class ContrastSettings:
+    """How contrast roll-outs are made (``BatchIRL(contrast_kwargs=...)`` takes these names).
+
+    :param horizon: most model steps of a roll-out from a data state
+    :param n_starts: data states each contrast policy starts from (drawn with the seed)
+    :param n_members: members of the dynamics ensemble
+    :param dynamics_steps: gradient steps of the ensemble
+    :param disagreement_quantile: a roll-out stops once the ensemble disagrees more than on this quantile of the
+        held-out demonstrations (pessimism); 1.0 uses their largest disagreement
+    :param discriminator_l2: L2 penalty of the logistic discriminator (``weight_method="discriminator"``)
+    """
+
+    horizon: int = 10
+    n_starts: int = 1000
+    n_members: int = 5
+    dynamics_steps: int = 2000
+    disagreement_quantile: float = 0.99
+    discriminator_l2: float = 1e-3
+
+    @classmethod
+    def from_kwargs(cls, kwargs: dict[str, Any] | None) -> ContrastSettings:
+        """Checked settings from ``contrast_kwargs``; an unknown name or a bad value raises naming it."""
+        kwargs = dict(kwargs or {})
+        known = [f.name for f in fields(cls)]
+        unknown = sorted(set(kwargs) - set(known))
+        if unknown:
+            raise ValueError(f"contrast_kwargs has unknown names {unknown}; known: {known}")
+        settings = cls(**kwargs)
+        for name in ("horizon", "n_starts", "n_members", "dynamics_steps"):
+            value = getattr(settings, name)
+            minimum = 2 if name == "n_members" else 1
+            if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+                raise ValueError(f"contrast_kwargs['{name}'] must be an integer >= {minimum}, got {value!r}")
+        q, l2 = settings.disagreement_quantile, settings.discriminator_l2
+        if isinstance(q, bool) or not isinstance(q, int | float) or not 0.0 < q <= 1.0:
+            raise ValueError(f"contrast_kwargs['disagreement_quantile'] must be in (0, 1], got {q!r}")
+        if isinstance(l2, bool) or not isinstance(l2, int | float) or not l2 >= 0.0:
+            raise ValueError(f"contrast_kwargs['discriminator_l2'] must be a number >= 0, got {l2!r}")
+        return settings
+
+
+def _parse_entry(entry: Any) -> tuple[str, float | None]:
+    """``("random", None)``, ``("pi0", eps)`` or ``("user", None)``; bad strings raise naming the entry."""
+    if not isinstance(entry, str):
+        if callable(entry) or hasattr(entry, "predict") or hasattr(entry, "action_probabilities"):
+            return "user", None
+        raise ValueError(f"contrast entry {entry!r} is neither a name ('random', 'pi0:EPS') nor a policy")
+    if entry == "random":
+        return "random", None
+    if entry.startswith("pi0:"):
+        try:
+            eps = float(entry[4:])
+        except ValueError:
+            eps = float("nan")
+        if 0.0 <= eps <= 1.0:
+            return "pi0", eps
+        raise ValueError(f"contrast entry {entry!r}: the share of random actions after 'pi0:' must be in [0, 1]")
+    if entry.startswith("user:"):
+        raise ValueError(
+            f"contrast entry {entry!r} names a user policy that a saved file cannot hold; pass contrast=[...] with "
+            "the policy object again to learn"
+        )
+    raise ValueError(f"contrast entry {entry!r} is unknown; use 'random', 'pi0:EPS' (EPS in [0, 1]) or a policy")
+
+
+def check_contrast(contrast: Any, allow_saved_users: bool = False) -> tuple[Any, ...] | None:
+    """``contrast`` as a tuple of checked entries (None: the paper's loop, no contrast).
+
+    :param contrast: None, or a non-empty sequence of ``"random"``, ``"pi0:EPS"`` and policies (anything
+        :func:`~sb3_batchirl.common.policies.action_probabilities` accepts)
+    :param allow_saved_users: accept the ``"user:NAME"`` placeholders a saved file holds (refused by ``learn``)
+    """
+    if contrast is None:
+        return None
+    if isinstance(contrast, str) or not isinstance(contrast, Sequence) or len(contrast) == 0:
+        raise ValueError(
+            f"contrast must be None or a non-empty list such as {list(DEFAULT_CONTRAST)}, got {contrast!r}"
+        )
+    for entry in contrast:
+        if not (allow_saved_users and isinstance(entry, str) and entry.startswith("user:")):
+            _parse_entry(entry)
+    return tuple(contrast)
+
+
+def contrast_names(contrast: tuple[Any, ...] | None) -> list[str] | None:
+    """JSON-able names of the entries: a user policy becomes ``"user:<its class name>"``."""
+    if contrast is None:
+        return None
+    return [e if isinstance(e, str) else f"user:{type(e).__qualname__}" for e in contrast]
+
+
+@dataclass(frozen=True)
+class ContrastRollouts:
+    """The steps of one contrast policy's model roll-outs.
+
+    :param name: the entry's name
+    :param observations: (M, *obs_shape) states visited
+    :param actions: (M,) the policy's actions there
+    :param paired_actions: (M,) uniform random actions paired with the states (the discriminator's contrast)
+    :param steps: (M,) model steps from the roll-out's data state (0 is the data state itself)
+    :param starts: (M,) the data transition each roll-out started from
+    :param stopped: share of roll-outs the disagreement stopped before the horizon
+    """
+
+    name: str
+    observations: np.ndarray
+    actions: np.ndarray
+    paired_actions: np.ndarray
+    steps: np.ndarray
+    starts: np.ndarray
+    stopped: float
+
+
+def _policy_fn(entry: Any, pi0: Any, n_actions: int, rng: np.random.Generator) -> Callable[[np.ndarray], np.ndarray]:
+    kind, eps = _parse_entry(entry)
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        uniform = rng.integers(n_actions, size=len(obs))
+        if kind == "random":
+            return uniform
+        if kind == "pi0":
+            greedy = action_probabilities(pi0, obs, n_actions).argmax(axis=1)
+            return np.where(rng.random(len(obs)) < (eps or 0.0), uniform, greedy)
+        probs = action_probabilities(entry, obs, n_actions)  # a user policy, sampled from its own probabilities
+        return (np.cumsum(probs, axis=1) < rng.random(len(obs))[:, None]).sum(axis=1).clip(max=n_actions - 1)
+
+    return act
+
+
+def rollout_contrast(
+    contrast: Sequence[Any],
+    train: DemonstrationBuffer,
+    val: DemonstrationBuffer,
+    pi0: Any,
+    settings: ContrastSettings,
+    seed: int | None,
+    model: DynamicsModel | None = None,
+) -> list[ContrastRollouts]:
+    """Roll every contrast policy out in the model from the same ``n_starts`` data states of ``train``.
+
+    :param contrast: checked entries (see :func:`check_contrast`)
+    :param train: the demonstrations the model is fitted on and the roll-outs start from
+    :param val: held-out demonstrations: their disagreement sets the stopping threshold
+    :param pi0: the policy behind ``"pi0:EPS"`` entries (TRIL's)
+    :param settings: horizon, number of starts, ensemble size, stopping quantile
+    :param seed: seeds the ensemble, the starts and every random action
+    :param model: a dynamics model to use instead of fitting an ensemble (an exact one in tests)
+    """
+    if model is None:
+        model = fit_dynamics(train, settings.n_members, seed, steps=settings.dynamics_steps)
+    rng = np.random.default_rng(seed)
+    held_out = val.flat()
+    _, _, calibration = model.step(held_out["observations"], held_out["actions"], rng)
+    finite = calibration[np.isfinite(calibration)]
+    threshold = float(np.quantile(finite, settings.disagreement_quantile)) if finite.size else np.inf
+    flat = train.flat()
+    starts = rng.integers(train.n_transitions, size=settings.n_starts)
+    out = []
+    for entry, name in zip(contrast, contrast_names(tuple(contrast)) or [], strict=True):
+        act = _policy_fn(entry, pi0, train.n_actions, rng)
+        obs, alive_idx = flat["observations"][starts], np.arange(len(starts))
+        rows: dict[str, list[np.ndarray]] = {"obs": [], "act": [], "paired": [], "step": [], "start": []}
+        stopped = 0
+        for t in range(settings.horizon):
+            actions = act(obs)
+            for key, value in (("obs", obs), ("act", actions), ("step", np.full(len(obs), t))):
+                rows[key].append(value)
+            rows["paired"].append(rng.integers(train.n_actions, size=len(obs)))
+            rows["start"].append(starts[alive_idx])
+            if t == settings.horizon - 1:
+                break
+            nxt, done, disagreement = model.step(obs, actions, rng)
+            unsure = disagreement > threshold  # pessimism: the next state is not trusted, the roll-out ends here
+            stopped += int(np.sum(unsure & ~done))
+            keep = ~(done | unsure)
+            obs, alive_idx = nxt[keep], alive_idx[keep]
+            if len(obs) == 0:
+                break
+        out.append(
+            ContrastRollouts(
+                name,
+                np.concatenate(rows["obs"]),
+                np.concatenate(rows["act"]).astype(np.int64),
+                np.concatenate(rows["paired"]).astype(np.int64),
+                np.concatenate(rows["step"]),
+                np.concatenate(rows["start"]),
+                stopped / len(starts),
+            )
+        )
+    return out
+
+
+def _features(
+    feature_map: StateActionFeatures, space: spaces.Space, obs: np.ndarray, actions: np.ndarray
+) -> np.ndarray:
+    device = next(iter([*feature_map.parameters(), *feature_map.buffers()]), th.zeros(())).device
+    tensor = obs_array_to_tensor(np.asarray(obs), space, device)
+    return feature_map(tensor, th.as_tensor(actions, device=device)).double().cpu().numpy()
+
+
+def _expert_continuations(train: DemonstrationBuffer, starts: np.ndarray, horizon: int) -> tuple[np.ndarray, ...]:
+    """Data indices and steps of the expert's own next ``horizon`` transitions from each start (within its
+    trajectory): the expert's side of every contrast gap."""
+    ends = np.repeat(train.traj_ends, train.trajectory_lengths())[starts]
+    idx = starts[:, None] + np.arange(horizon)[None, :]
+    valid = idx < ends[:, None]
+    return idx[valid], np.broadcast_to(np.arange(horizon), idx.shape)[valid]
+
+
+def contrast_gaps(
+    rollouts: Sequence[ContrastRollouts],
+    train: DemonstrationBuffer,
+    feature_map: StateActionFeatures,
+    gamma: float,
+    horizon: int,
+) -> np.ndarray:
+    """Rows ``mu_E - mu_c`` for the max-margin QP, one per contrast policy: (k, d).
+
+    Both sides are discounted ``horizon``-step feature sums from the same data states, the expert's from its own
+    continuation in the data, the contrast's from its model roll-outs; each is averaged per discounted step (a
+    roll-out stopped early contributes the steps it trusted) and scaled to the discounted length of ``mu_E``'s
+    trajectories, so a contrast gap is in the units of the iterates' ``mu_E - mu_j``.
+    """
+    lengths = train.trajectory_lengths()
+    scale = float(np.mean((1.0 - gamma ** lengths.astype(np.float64)) / (1.0 - gamma))) if gamma < 1 else lengths.mean()
+    flat = train.flat()
+    space = train.observation_space
+    gaps = []
+    for roll in rollouts:
+        idx, steps = _expert_continuations(train, np.unique(roll.starts), horizon)
+        expert = _features(feature_map, space, flat["observations"][idx], flat["actions"][idx])
+        discount_e = gamma ** steps.astype(np.float64)
+        mu_e = discount_e @ expert / discount_e.sum()
+        phi = _features(feature_map, space, roll.observations, roll.actions)
+        discount_c = gamma ** roll.steps.astype(np.float64)
+        gaps.append(scale * (mu_e - discount_c @ phi / discount_c.sum()))
+    return np.array(gaps)
+
+
+def discriminator_weights(
+    rollouts: Sequence[ContrastRollouts],
+    train: DemonstrationBuffer,
+    feature_map: StateActionFeatures,
+    l2: float,
+    newton_steps: int = 50,
+) -> tuple[np.ndarray, float]:
+    """Logistic regression on ``phi(s, a)``, the expert's pairs (label 1) against the contrast states paired with
+    uniform random actions (label 0), each class of total weight 1/2; returns unit-norm ``w`` (the bias, a
+    constant reward offset, is dropped) and the weighted training accuracy.
+
+    Solved by Newton's method (IRLS) on the L2-penalised log-loss: a strictly convex problem, exact and
+    deterministic.
+    """
+    flat = train.flat()
+    space = train.observation_space
+    expert = _features(feature_map, space, flat["observations"], flat["actions"])
+    contrast = np.concatenate([_features(feature_map, space, r.observations, r.paired_actions) for r in rollouts])
+    x = np.concatenate([expert, contrast])
+    x = np.concatenate([x, np.ones((len(x), 1))], axis=1)  # bias column
+    y = np.concatenate([np.ones(len(expert)), np.zeros(len(contrast))])
+    sample_w = np.concatenate([np.full(len(expert), 0.5 / len(expert)), np.full(len(contrast), 0.5 / len(contrast))])
+    penalty = np.full(x.shape[1], float(l2))
+    penalty[-1] = 1e-10  # the bias is not penalised (a tiny ridge keeps the Hessian invertible)
+    theta = np.zeros(x.shape[1])
+    for _ in range(newton_steps):
+        p = 1.0 / (1.0 + np.exp(-(x @ theta)))
+        grad = x.T @ (sample_w * (p - y)) + penalty * theta
+        hess = (x * (sample_w * p * (1.0 - p))[:, None]).T @ x + np.diag(penalty)
+        step = np.linalg.solve(hess, grad)
+        theta -= step
+        if float(np.max(np.abs(step))) < 1e-10:
+            break
+    if not np.all(np.isfinite(theta)):
+        raise FloatingPointError("the contrast discriminator's weights are NaN/inf")
+    accuracy = float(sample_w @ ((x @ theta > 0) == (y > 0.5)))
+    w = theta[:-1]
+    norm = float(np.linalg.norm(w))
+    return (w / norm if norm > 0 else w), accuracy

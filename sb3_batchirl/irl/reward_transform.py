@@ -1,0 +1,62 @@
+"""The transform the demonstrations call for, applied to ``w . phi`` before a user trains on it.
+
+``w . phi`` is only defined up to a positive scale and, since the one-hot action features sum to a constant, up to
+an offset. Neither changes which of two policies the reward prefers, but both change what a fresh agent learns when
+episodes can end: a reward of one sign already says "keep going" (positive) or "finish" (negative). The sign is
+information the data hold, so it is taken from them:
+
+* **standardise**: divide by the reward's std on the demonstrations (a scale agents' defaults suit);
+* **sign rule**: when most demonstrations end by termination (the expert reached its goal), shift so that the
+  reward is <= 0 on every demonstration step (a cost: ending sooner pays); when most are cut by a time limit (the
+  expert kept going), shift so that it is >= 0 there (surviving pays).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from sb3_batchirl.data.buffer import DemonstrationBuffer
+from sb3_batchirl.rewards import LearnedReward
+
+__all__ = ["demonstrations_end_by_termination", "fit_reward_transform", "parse_reward_transform"]
+
+
+def demonstrations_end_by_termination(demos: DemonstrationBuffer) -> bool:
+    """Whether most trajectories end with a terminal transition (not a time-limit cut)."""
+    ends = demos.flat()["terminations"][demos.traj_ends - 1]
+    return bool(ends.mean() > 0.5)
+
+
+def fit_reward_transform(raw: LearnedReward, demos: DemonstrationBuffer) -> dict[str, Any]:
+    """``{"shift", "scale", "sign"}`` for ``raw`` (the untransformed ``w . phi``) from the demonstrations.
+
+    :param raw: the reward with ``shift=0, scale=1``
+    :param demos: the demonstrations (BatchIRL's training split)
+    :return: JSON-able transform: ``sign`` is ``"cost"`` (<= 0 on the data) or ``"gain"`` (>= 0 on the data)
+    """
+    flat = demos.flat()
+    values = raw(flat["observations"], flat["actions"]).astype(np.float64)
+    scale = max(float(values.std()), 1e-8)
+    cost = demonstrations_end_by_termination(demos)
+    shift = float(values.max() if cost else values.min())
+    return {"shift": shift, "scale": scale, "sign": "cost" if cost else "gain"}
+
+
+def parse_reward_transform(value: Any) -> dict[str, Any] | None:
+    """A saved transform, checked (a file is input); None stays None (a file from before the transform).
+
+    :raises ValueError: naming what is wrong
+    """
+    if value is None:
+        return None
+    ok = isinstance(value, dict) and set(value) == {"shift", "scale", "sign"}
+    numbers = ok and all(
+        isinstance(value[k], int | float) and not isinstance(value[k], bool) for k in ("shift", "scale")
+    )
+    if not (numbers and np.isfinite(value["shift"]) and np.isfinite(value["scale"]) and value["scale"] > 0):
+        raise ValueError(f"reward_transform must hold a finite shift, a scale > 0 and a sign, got {value!r}")
+    if value["sign"] not in ("cost", "gain"):
+        raise ValueError(f"reward_transform's sign must be 'cost' or 'gain', got {value['sign']!r}")
+    return dict(value)
