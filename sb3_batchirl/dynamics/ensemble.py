@@ -3,9 +3,9 @@
 Used to roll contrast policies out without the simulator (:mod:`sb3_batchirl.irl.contrast`), with pessimism as in
 MOPO (Yu et al., NeurIPS 2020) and CLARE (Yue et al., ICLR 2023): a roll-out stops where the members disagree.
 
-* :class:`DynamicsEnsemble` (``Box`` observations): ``K`` MLPs, trained together as one batched network, each on its
-  own bootstrap stream of minibatches, predict the standardised state change ``s' - s`` from ``(s, a)``. A
-  termination head is trained only when the data hold terminal transitions; otherwise nothing ever terminates.
+* :class:`DynamicsEnsemble` (``Box`` observations): ``K`` ridge regressions on their own random Fourier features,
+  each fitted to a bootstrap resample, predict the standardised state change ``s' - s`` from ``(s, a)``. A
+  termination score is fitted only when the data hold terminal transitions; otherwise nothing ever terminates.
 * :class:`TabularEnsemble` (``Discrete`` observations): ``K`` empirical transition tables, each from a bootstrap
   resample of the transitions; a pair no member has seen has infinite disagreement.
 
@@ -14,15 +14,10 @@ Both follow :class:`DynamicsModel`: ``step(obs, actions, generator) -> (next_obs
 
 from __future__ import annotations
 
-import contextlib
-import itertools
-import math
 from typing import Protocol
 
 import numpy as np
-import torch as th
 from gymnasium import spaces
-from torch import nn
 
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 
@@ -40,44 +35,37 @@ class DynamicsModel(Protocol):
         ...
 
 
-class _BatchedLinear(nn.Module):
-    """``K`` independent linear layers applied to a (K, B, n_in) batch in one ``baddbmm``."""
-
-    def __init__(self, n_members: int, n_in: int, n_out: int) -> None:
-        super().__init__()
-        bound = 1.0 / math.sqrt(n_in)  # nn.Linear's default initialisation, member by member
-        self.weight = nn.Parameter(th.empty(n_members, n_in, n_out).uniform_(-bound, bound))
-        self.bias = nn.Parameter(th.empty(n_members, 1, n_out).uniform_(-bound, bound))
-
-    def forward(self, x: th.Tensor) -> th.Tensor:
-        return th.baddbmm(self.bias, x, self.weight)
-
-
 class DynamicsEnsemble:
-    """``K`` MLP next-state predictors for ``Box`` observations, fitted on demonstrations.
+    """``K`` next-state predictors for ``Box`` observations, fitted on demonstrations in closed form.
+
+    Each member is a ridge regression on its own random Fourier features (an RBF kernel on the standardised
+    ``(s, onehot(a))``; Rahimi & Recht, 2007), fitted to a bootstrap resample of the transitions: the members
+    agree where the data are and extrapolate differently away from them. They predict the standardised state
+    change ``s' - s``. A termination score is fitted the same way (class-balanced) only when the data hold terminal
+    transitions; otherwise nothing ever terminates. Closed form: exact, deterministic and fast on a CPU.
 
     :param buffer: the demonstrations (the training split)
-    :param n_members: ensemble size ``K`` (at least 2 to measure disagreement; 5 by default)
-    :param hidden_sizes: hidden layers of every member
-    :param steps: gradient steps (all members at once)
-    :param batch_size: minibatch size of each member
-    :param learning_rate: Adam learning rate
-    :param seed: seeds the initialisation and the minibatches (locally: the global RNGs are left alone)
+    :param n_members: ensemble size ``K`` (at least 2 to measure disagreement)
+    :param n_features: random features of each member
+    :param lengthscale: RBF lengthscale on standardised inputs
+    :param ridge: L2 penalty of each member's regression (per transition)
+    :param seed: seeds the features and the resamples
     """
 
     def __init__(
         self,
         buffer: DemonstrationBuffer,
         n_members: int = 5,
-        hidden_sizes: tuple[int, ...] = (64, 64),
-        steps: int = 2000,
-        batch_size: int = 256,
-        learning_rate: float = 1e-3,
+        n_features: int = 256,
+        lengthscale: float = 1.0,
+        ridge: float = 1e-4,
         seed: int | None = None,
     ) -> None:
         if not isinstance(buffer.observation_space, spaces.Box):
             raise ValueError("DynamicsEnsemble needs Box observations; use TabularEnsemble for Discrete ones")
-        _check_sizes(n_members, steps, batch_size, hidden_sizes)
+        _check_sizes(n_members, n_features)
+        if not (lengthscale > 0 and ridge > 0):
+            raise ValueError(f"lengthscale and ridge must be > 0, got {lengthscale}, {ridge}")
         flat = buffer.flat()
         obs = flat["observations"].reshape(buffer.n_transitions, -1).astype(np.float64)
         nxt = flat["next_observations"].reshape(buffer.n_transitions, -1).astype(np.float64)
@@ -87,90 +75,70 @@ class DynamicsEnsemble:
         self._delta_mean, self._delta_std = (nxt - obs).mean(axis=0), _std(nxt - obs)
         self._low = buffer.observation_space.low.reshape(-1).astype(np.float64)
         self._high = buffer.observation_space.high.reshape(-1).astype(np.float64)
-        terminal = flat["terminations"]
+        terminal = flat["terminations"].astype(np.float64)
         self.learns_terminations = bool(terminal.any())  # none in the data: none invented
-        width = obs.shape[1]
-        seeded = th.random.fork_rng(devices=[]) if seed is not None else contextlib.nullcontext()
-        with seeded:
-            if seed is not None:
-                th.manual_seed(seed)
-            sizes = [width + self.n_actions, *hidden_sizes]
-            layers: list[nn.Module] = []
-            for n_in, n_out in itertools.pairwise(sizes):
-                layers += [_BatchedLinear(n_members, n_in, n_out), nn.SiLU()]
-            layers.append(_BatchedLinear(n_members, sizes[-1], width + 1))  # state change, termination logit
-            self.network = nn.Sequential(*layers)
-            self.train_loss = self._fit(obs, flat["actions"], nxt, terminal, steps, batch_size, learning_rate, seed)
-        self.network.eval().requires_grad_(False)
+        rng = np.random.default_rng(seed)
+        width = obs.shape[1] + self.n_actions
+        self._proj = rng.normal(0.0, 1.0 / lengthscale, size=(n_members, width, n_features))
+        self._phase = rng.uniform(0.0, 2.0 * np.pi, size=(n_members, 1, n_features))
+        targets = np.concatenate([(nxt - obs - self._delta_mean) / self._delta_std, terminal[:, None]], axis=1)
+        # Terminal rows weigh as much as all the others together, so the score does not learn "never".
+        balance = np.where(terminal > 0, max((1 - terminal).sum() / max(terminal.sum(), 1.0), 1.0), 1.0)
+        x = self._inputs(obs, flat["actions"])
+        self._coef = np.stack(
+            [
+                self._fit_member(k, x, targets, balance, rng.integers(len(x), size=len(x)), ridge)
+                for k in range(n_members)
+            ]
+        )
 
-    def _inputs(self, obs: np.ndarray, actions: np.ndarray) -> th.Tensor:
-        x = th.as_tensor((obs - self._obs_mean) / self._obs_std, dtype=th.float32)
-        onehot = nn.functional.one_hot(th.as_tensor(actions, dtype=th.long), self.n_actions).float()
-        return th.cat([x, onehot], dim=1)
+    def _inputs(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        onehot = np.eye(self.n_actions)[np.asarray(actions, dtype=np.int64).reshape(-1)]
+        return np.concatenate([(obs - self._obs_mean) / self._obs_std, onehot], axis=1)
 
-    def _fit(
-        self,
-        obs: np.ndarray,
-        actions: np.ndarray,
-        nxt: np.ndarray,
-        terminal: np.ndarray,
-        steps: int,
-        batch_size: int,
-        learning_rate: float,
-        seed: int | None,
-    ) -> float:
-        inputs = self._inputs(obs, actions)
-        targets = th.as_tensor((nxt - obs - self._delta_mean) / self._delta_std, dtype=th.float32)
-        ends = th.as_tensor(terminal, dtype=th.float32)
-        # Rare terminal transitions get the weight of all the others, so the head does not learn "never".
-        pos_weight = th.tensor(max(float((1 - ends).sum()) / max(float(ends.sum()), 1.0), 1.0))
-        gen = th.Generator().manual_seed(seed if seed is not None else int(th.randint(2**62, ()).item()))
-        optimizer = th.optim.Adam(self.network.parameters(), lr=learning_rate)
-        loss = th.zeros(())
-        for _ in range(steps):
-            # Each member draws its own minibatch (with replacement): a bootstrap stream per member.
-            idx = th.randint(len(inputs), (self.n_members, batch_size), generator=gen)
-            out = self.network(inputs[idx])
-            loss = nn.functional.mse_loss(out[..., :-1], targets[idx])
-            if self.learns_terminations:
-                bce = nn.functional.binary_cross_entropy_with_logits(out[..., -1], ends[idx], pos_weight=pos_weight)
-                loss = loss + bce
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-        if not math.isfinite(float(loss.detach())):
-            raise FloatingPointError("DynamicsEnsemble: the training loss is NaN/inf")
-        return float(loss)
+    def _features(self, k: int, x: np.ndarray) -> np.ndarray:
+        d = self._proj.shape[2]
+        return np.concatenate([np.sqrt(2.0 / d) * np.cos(x @ self._proj[k] + self._phase[k]), np.ones((len(x), 1))], 1)
 
-    @th.no_grad()
+    def _fit_member(
+        self, k: int, x: np.ndarray, targets: np.ndarray, balance: np.ndarray, rows: np.ndarray, ridge: float
+    ) -> np.ndarray:
+        """Ridge regression of member ``k`` on the bootstrap ``rows`` (the termination column class-balanced)."""
+        feats = self._features(k, x[rows])
+        coef = np.empty((feats.shape[1], targets.shape[1]))
+        penalty = ridge * len(rows) * np.eye(feats.shape[1])
+        coef[:, :-1] = np.linalg.solve(feats.T @ feats + penalty, feats.T @ targets[rows, :-1])
+        weighted = feats * balance[rows, None]
+        coef[:, -1] = np.linalg.solve(weighted.T @ feats + penalty, weighted.T @ targets[rows, -1])
+        return coef
+
     def predict(self, observations: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Every member's prediction: (K, B, obs_dim) next observations and (K, B) termination probabilities."""
+        """Every member's prediction: (K, B, obs_dim) next observations and (K, B) termination scores."""
         obs = np.asarray(observations, dtype=np.float64).reshape(len(observations), -1)
-        x = self._inputs(obs, np.asarray(actions).reshape(-1))
-        out = self.network(x.expand(self.n_members, -1, -1)).double().numpy()
+        x = self._inputs(obs, actions)
+        out = np.stack([self._features(k, x) @ self._coef[k] for k in range(self.n_members)])
         nxt = obs + self._delta_mean + out[..., :-1] * self._delta_std
-        done = 1.0 / (1.0 + np.exp(-out[..., -1])) if self.learns_terminations else np.zeros(out.shape[:2])
+        done = out[..., -1] if self.learns_terminations else np.zeros(out.shape[:2])
         return np.clip(nxt, self._low, self._high), done
+
+    def _disagreement(self, nxt: np.ndarray) -> np.ndarray:
+        scaled = nxt / self._delta_std
+        return np.linalg.norm(scaled - scaled.mean(axis=0), axis=2).max(axis=0)
 
     def disagreement(self, observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """(B,) largest distance of a member's prediction from the members' mean, in units of the data's
         state-change std (the MOPO-style score: 0 where the members agree)."""
-        nxt, _ = self.predict(observations, actions)
-        scaled = nxt / self._delta_std
-        return np.linalg.norm(scaled - scaled.mean(axis=0), axis=2).max(axis=0)
+        return self._disagreement(self.predict(observations, actions)[0])
 
     def step(
         self, observations: np.ndarray, actions: np.ndarray, generator: np.random.Generator
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One model step: a random member's prediction per row (MOPO), terminal where the members' mean
-        probability exceeds 1/2, and the disagreement of the step."""
+        termination score exceeds 1/2, and the disagreement of the step."""
         nxt, done = self.predict(observations, actions)
         member = generator.integers(self.n_members, size=nxt.shape[1])
-        rows = np.arange(nxt.shape[1])
-        scaled = nxt / self._delta_std
-        disagreement = np.linalg.norm(scaled - scaled.mean(axis=0), axis=2).max(axis=0)
-        next_obs = nxt[member, rows].reshape(len(rows), *self.obs_shape)
-        return next_obs, done.mean(axis=0) > 0.5, disagreement
+        next_obs = nxt[member, np.arange(nxt.shape[1])].reshape(nxt.shape[1], *self.obs_shape)
+        return next_obs, done.mean(axis=0) > 0.5, self._disagreement(nxt)
 
 
 class TabularEnsemble:
@@ -185,7 +153,7 @@ class TabularEnsemble:
         space = buffer.observation_space
         if not isinstance(space, spaces.Discrete):
             raise ValueError("TabularEnsemble needs Discrete observations; use DynamicsEnsemble for Box ones")
-        _check_sizes(n_members, 1, 1, ())
+        _check_sizes(n_members, 1)
         flat = buffer.flat()
         self.start, n_states, self.n_actions = int(space.start), int(space.n), buffer.n_actions
         s = flat["observations"].astype(np.int64) - self.start
@@ -239,11 +207,8 @@ def _std(x: np.ndarray) -> np.ndarray:
     return np.where(std > 1e-8, std, 1.0)  # a constant column keeps unit scale
 
 
-def _check_sizes(n_members: int, steps: int, batch_size: int, hidden_sizes: tuple[int, ...]) -> None:
+def _check_sizes(n_members: int, n_features: int) -> None:
     if isinstance(n_members, bool) or not isinstance(n_members, int) or n_members < 2:
         raise ValueError(f"n_members must be an integer >= 2 (disagreement needs two members), got {n_members!r}")
-    for name, value in (("steps", steps), ("batch_size", batch_size)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-    if any(int(h) < 1 for h in hidden_sizes):
-        raise ValueError(f"hidden_sizes must be >= 1, got {list(hidden_sizes)}")
+    if isinstance(n_features, bool) or not isinstance(n_features, int) or n_features < 1:
+        raise ValueError(f"n_features must be an integer >= 1, got {n_features!r}")

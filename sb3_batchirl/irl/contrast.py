@@ -49,7 +49,7 @@ class ContrastSettings:
     :param horizon: most model steps of a roll-out from a data state
     :param n_starts: data states each contrast policy starts from (drawn with the seed)
     :param n_members: members of the dynamics ensemble
-    :param dynamics_steps: gradient steps of the ensemble
+    :param dynamics_features: random features of each ensemble member
     :param disagreement_quantile: a roll-out stops once the ensemble disagrees more than on this quantile of the
         held-out demonstrations (pessimism); 1.0 uses their largest disagreement
     :param discriminator_l2: L2 penalty of the logistic discriminator (``weight_method="discriminator"``)
@@ -58,7 +58,7 @@ class ContrastSettings:
     horizon: int = 10
     n_starts: int = 1000
     n_members: int = 5
-    dynamics_steps: int = 2000
+    dynamics_features: int = 256
     disagreement_quantile: float = 0.99
     discriminator_l2: float = 1e-3
 
@@ -71,7 +71,7 @@ class ContrastSettings:
         if unknown:
             raise ValueError(f"contrast_kwargs has unknown names {unknown}; known: {known}")
         settings = cls(**kwargs)
-        for name in ("horizon", "n_starts", "n_members", "dynamics_steps"):
+        for name in ("horizon", "n_starts", "n_members", "dynamics_features"):
             value = getattr(settings, name)
             minimum = 2 if name == "n_members" else 1
             if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
@@ -192,7 +192,7 @@ def rollout_contrast(
     :param model: a dynamics model to use instead of fitting an ensemble (an exact one in tests)
     """
     if model is None:
-        model = fit_dynamics(train, settings.n_members, seed, steps=settings.dynamics_steps)
+        model = fit_dynamics(train, settings.n_members, seed, n_features=settings.dynamics_features)
     rng = np.random.default_rng(seed)
     held_out = val.flat()
     _, _, calibration = model.step(held_out["observations"], held_out["actions"], rng)

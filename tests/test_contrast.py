@@ -1,0 +1,207 @@
+"""Contrast policies in a model: they make the learned reward rank the expert first where the paper's loop does not.
+
+The ranking test is exact: a 7-state survival chain (both ends terminal) with known dynamics, an expert that
+oscillates 2 <-> 3, a near-expert iterate ``pi_0`` that oscillates 3 <-> 4, and two state features, "in the centre"
+(what the expert cares about) and the position (incidental). ``pi_0`` matches the expert on the first, so the
+paper's QP against ``pi_0`` alone puts all its weight on the position, and a random policy that falls off the chain
+then outranks the expert. Contrast roll-outs in the exact model add the missing constraints. Values are exact
+discounted feature expectations from the data's start states.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from torch import nn
+
+from sb3_batchirl import BatchIRL, load_demonstrations
+from sb3_batchirl.data import DemonstrationBuffer
+from sb3_batchirl.dynamics import DynamicsEnsemble, TabularEnsemble
+from sb3_batchirl.features import StateActionFeatures
+from sb3_batchirl.irl import contrast as ctr
+from sb3_batchirl.irl.feature_expectations import expert_feature_expectations
+from sb3_batchirl.irl.max_margin import max_margin_weights
+
+N, A, GAMMA, T = 7, 2, 0.9, 20
+EDGES = (0, N - 1)  # falling off the chain ends the episode
+NEXT = np.array([[max(s - 1, 0), min(s + 1, N - 1)] for s in range(N)])
+EXPERT = np.array([[0, 1] if s <= 2 else [1, 0] for s in range(N)], dtype=float)  # 2 <-> 3
+PI0 = np.array([[0, 1] if s <= 3 else [1, 0] for s in range(N)], dtype=float)  # 3 <-> 4
+RANDOM = np.full((N, A), 0.5)
+
+
+class ChainFeatures(nn.Module):
+    """``phi(s) = (1[2 <= s <= 4], s / N)`` from one-hot states."""
+
+    def forward(self, onehot: th.Tensor) -> th.Tensor:
+        s = onehot.argmax(dim=1).double()
+        return th.stack([((s >= 2) & (s <= 4)).double(), s / N], dim=1).to(onehot.dtype)
+
+
+class ExactChain:
+    """The chain's true dynamics as a :class:`~sb3_batchirl.dynamics.DynamicsModel` (never unsure)."""
+
+    def step(self, obs: np.ndarray, actions: np.ndarray, generator: np.random.Generator) -> tuple[np.ndarray, ...]:
+        nxt = NEXT[np.asarray(obs, dtype=np.int64).reshape(-1), np.asarray(actions)]
+        return nxt, np.isin(nxt, EDGES), np.zeros(len(nxt))
+
+
+class TablePolicy:
+    def __init__(self, table: np.ndarray) -> None:
+        self.table = table
+
+    def action_probabilities(self, obs: np.ndarray) -> np.ndarray:
+        return self.table[np.asarray(obs, dtype=np.int64).reshape(-1)]
+
+
+def chain_demos() -> DemonstrationBuffer:
+    rows: dict[str, list[Any]] = {"obs": [], "act": [], "next": [], "trunc": []}
+    for start in range(1, N - 1):
+        s = start
+        for t in range(T):
+            a = int(EXPERT[s].argmax())
+            for key, value in (("obs", s), ("act", a), ("next", NEXT[s, a]), ("trunc", t == T - 1)):
+                rows[key].append(value)
+            s = NEXT[s, a]
+    n = len(rows["obs"])
+    return DemonstrationBuffer(
+        spaces.Discrete(N),
+        spaces.Discrete(A),
+        observations=np.array(rows["obs"]),
+        actions=np.array(rows["act"]),
+        next_observations=np.array(rows["next"]),
+        terminations=np.zeros(n, dtype=bool),
+        truncations=np.array(rows["trunc"]),
+    )
+
+
+FM = StateActionFeatures(ChainFeatures(), 2, A, 1.0)
+PHI = FM(th.eye(N).repeat_interleave(A, 0), th.arange(A).repeat(N)).double().numpy().reshape(N, A, -1)
+
+
+def exact_mu(policy: np.ndarray, p0: np.ndarray) -> np.ndarray:
+    """``sum_{t < T} gamma^t E[phi(s_t, a_t)]`` from ``p0``, exactly (terminal states absorb)."""
+    d, total = p0.copy(), np.zeros(PHI.shape[2])
+    for t in range(T):
+        total += GAMMA**t * np.einsum("s,sa,sad->d", d, policy, PHI)
+        nxt = np.zeros(N)
+        for a in range(A):
+            np.add.at(nxt, NEXT[:, a], d * policy[:, a])
+        d = np.where(np.isin(np.arange(N), EDGES), 0.0, nxt)
+    return total
+
+
+def test_contrast_ranks_the_expert_first_where_the_papers_loop_does_not() -> None:
+    demos = chain_demos()
+    p0 = np.bincount(demos.flat()["observations"][demos.traj_starts].astype(int), minlength=N) / demos.n_trajectories
+    mu_e = expert_feature_expectations(demos, FM, GAMMA)
+    np.testing.assert_allclose(mu_e, exact_mu(EXPERT, p0), atol=1e-12)
+    policies = {"expert": EXPERT, "pi0": PI0, "random": RANDOM, "pi0_eps0.5": 0.5 * PI0 + 0.5 * RANDOM}
+    mus = {name: exact_mu(table, p0) for name, table in policies.items()}
+
+    def ranks_expert_first(w: np.ndarray) -> bool:
+        return all(w @ mus["expert"] > w @ mu for name, mu in mus.items() if name != "expert")
+
+    paper = max_margin_weights(mu_e, [mus["pi0"]])
+    assert paper.status == "optimal" and w_value(paper.w, mus, "random") > w_value(paper.w, mus, "expert")
+    settings = ctr.ContrastSettings(horizon=10, n_starts=2000)
+    rollouts = ctr.rollout_contrast(
+        ("random", "pi0:0.5"), demos, demos, TablePolicy(PI0), settings, seed=0, model=ExactChain()
+    )
+    gaps = ctr.contrast_gaps(rollouts, demos, FM, GAMMA, settings.horizon)
+    with_contrast = max_margin_weights(mu_e, [mus["pi0"]], contrast_gaps=gaps)
+    assert with_contrast.status == "optimal" and ranks_expert_first(with_contrast.w)
+    w_disc, accuracy = ctr.discriminator_weights(rollouts, demos, FM, l2=1e-3)
+    assert ranks_expert_first(w_disc) and accuracy > 0.5
+    assert not ranks_expert_first(paper.w)
+
+
+def w_value(w: np.ndarray, mus: dict[str, np.ndarray], name: str) -> float:
+    return float(w @ mus[name])
+
+
+def test_rollouts_end_at_terminal_states_and_stop_where_the_model_is_unsure() -> None:
+    demos = chain_demos()
+    settings = ctr.ContrastSettings(horizon=10, n_starts=500)
+    (roll,) = ctr.rollout_contrast(("random",), demos, demos, None, settings, seed=1, model=ExactChain())
+    assert not np.isin(roll.observations, EDGES).any()  # a roll-out ends on reaching an edge: never stepped from it
+    assert roll.steps.max() == 9 and (roll.steps == 0).sum() == 500
+    # The empirical tables have never seen the edges, nor the action "right" at 3: roll-outs stop before them.
+    tables = TabularEnsemble(demos, n_members=5, seed=0)
+    (roll,) = ctr.rollout_contrast(("random",), demos, demos, None, settings, seed=1, model=tables)
+    assert roll.stopped > 0.4 and set(np.unique(roll.observations)) <= {1, 2, 3, 4, 5}
+
+
+def test_disagreement_grows_off_the_data() -> None:
+    rng = np.random.default_rng(0)
+    states = [rng.uniform(-1.0, 1.0, size=(12, 2))]  # 12 trajectories of 50 steps, staying inside [-1, 1]^2
+    actions = rng.integers(2, size=(50, 12))
+    for t in range(50):
+        s = states[-1]
+        states.append(0.9 * s + 0.1 * np.stack([np.sin(3 * s[:, 0]), 2.0 * actions[t] - 1.0], axis=1))
+    path = np.stack(states)  # (51, 12, 2)
+    obs = path[:-1].transpose(1, 0, 2).reshape(-1, 2).astype(np.float32)
+    nxt = path[1:].transpose(1, 0, 2).reshape(-1, 2).astype(np.float32)
+    actions = actions.T.reshape(-1)
+    n = len(obs)
+    space = spaces.Box(-10.0, 10.0, shape=(2,), dtype=np.float32)
+    demos = DemonstrationBuffer(
+        space,
+        spaces.Discrete(2),
+        observations=obs,
+        actions=actions,
+        next_observations=nxt,
+        terminations=np.zeros(n, dtype=bool),
+        truncations=(np.arange(n) % 50 == 49),
+    )
+    model = DynamicsEnsemble(demos, n_members=5, seed=0)
+    assert not model.learns_terminations  # the data hold no terminal transition: none is invented
+    on_data = model.disagreement(obs[:200], actions[:200]).mean()
+    probe_actions = np.zeros(200, dtype=np.int64)
+    for distance in (1.5, 3.0, 6.0, 9.0):  # the data lie in [-1, 1]^2
+        off = model.disagreement(np.full((200, 2), distance, dtype=np.float32), probe_actions).mean()
+        assert off > 3 * on_data, distance
+    _, done, _ = model.step(obs, actions, np.random.default_rng(0))
+    assert not done.any()
+    again = DynamicsEnsemble(demos, n_members=5, seed=0)  # same seed, same model
+    np.testing.assert_array_equal(again.predict(obs, actions)[0], model.predict(obs, actions)[0])
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"contrast": ["bogus"]}, "contrast entry 'bogus' is unknown"),
+        ({"contrast": ["pi0:1.5"]}, r"contrast entry 'pi0:1.5'.*\[0, 1\]"),
+        ({"contrast": ["pi0:x"]}, r"contrast entry 'pi0:x'"),
+        ({"contrast": []}, "contrast must be None or a non-empty list"),
+        ({"contrast": "random"}, "contrast must be None or a non-empty list"),
+        ({"contrast": [3]}, "contrast entry 3 is neither"),
+        ({"contrast_kwargs": {"horizon": 0}}, r"contrast_kwargs\['horizon'\] must be an integer >= 1"),
+        ({"contrast_kwargs": {"n_members": 1}}, r"contrast_kwargs\['n_members'\] must be an integer >= 2"),
+        ({"contrast_kwargs": {"disagreement_quantile": 0.0}}, r"disagreement_quantile'\] must be in \(0, 1\]"),
+        ({"contrast_kwargs": {"discriminator_l2": -1.0}}, r"discriminator_l2'\] must be a number >= 0"),
+        ({"contrast_kwargs": {"horizen": 3}}, r"contrast_kwargs has unknown names \['horizen'\]"),
+        ({"weight_method": "discriminator", "contrast": None}, "'discriminator' needs contrast policies"),
+        ({"weight_method": "projection"}, "'projection' does not use contrast policies"),
+    ],
+)
+def test_bad_contrast_settings_raise_naming_them(kwargs: dict[str, Any], match: str) -> None:
+    demos = load_demonstrations("CartPole-v1", n_trajectories=2, seed=0)
+    with pytest.raises(ValueError, match=match):
+        BatchIRL("MlpPolicy", demos, device="cpu", **kwargs)
+
+
+def test_a_user_policy_is_a_contrast_policy() -> None:
+    demos = chain_demos()
+    settings = ctr.ContrastSettings(horizon=4, n_starts=50)
+
+    def always_left(obs: np.ndarray) -> np.ndarray:
+        return np.zeros(len(obs), dtype=np.int64)
+
+    (roll,) = ctr.rollout_contrast((always_left,), demos, demos, None, settings, seed=0, model=ExactChain())
+    assert roll.name == "user:function"  # a saved file holds a user policy by its type name only
+    assert (roll.actions == 0).all() and roll.steps.max() == 3
