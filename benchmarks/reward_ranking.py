@@ -6,6 +6,12 @@ the mean ``model.learned_reward`` per step of each (all steps of all episodes po
 expert > expert-30% > random. The simulator is used only to evaluate. Rows are appended to
 ``benchmarks/results/reward_ranking/runs.csv`` as each model finishes; a rerun skips rows already there (resumable).
 
+Compute is scarce, so one ``contrast=None`` run (config ``paper``) gives two rows: its own, and the default
+configuration's (``weight_method="discriminator"``, the default contrast), whose reward depends only on the data
+split, TRIL's ``pi_0`` and ``phi`` and the seed, all identical in the two runs (the contrast roll-outs use private
+generators). ``--cost`` trains a real default run beside a ``paper`` run and checks that the derived reward equals
+the default run's (``derived_max_abs_diff`` in ``cost.json``). ``max_margin_contrast`` is always a run of its own.
+
     python -m benchmarks.reward_ranking --configs default paper --seeds 0 1 2
     python -m benchmarks.reward_ranking --cost   # wall time of a default CartPole 10-demo run vs contrast=None
 """
@@ -23,9 +29,11 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 
-from sb3_batchirl import BatchIRL
+from sb3_batchirl import BatchIRL, LearnedReward
 from sb3_batchirl.data.bundled import load_demonstrations
 from sb3_batchirl.data.experts import load_expert
+from sb3_batchirl.irl import contrast as ctr
+from sb3_batchirl.irl.reward_transform import fit_reward_transform
 
 RESULTS = Path(__file__).resolve().parent / "results" / "reward_ranking"
 ENVS = ("CartPole-v1", "MountainCar-v0", "Acrobot-v1")
@@ -50,12 +58,14 @@ FIELDS = [
     "best_iteration",
     "iterations",
     "train_seconds",
+    "source",
     "finished_at",
 ]
 
 
-def rollout_rewards(model: BatchIRL, env_id: str, policy: str, episodes: int, seed: int) -> float:
-    """Mean ``model.learned_reward`` per step over ``episodes`` simulator episodes of ``policy``."""
+def simulator_steps(env_id: str, policy: str, episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Observations and actions of ``episodes`` simulator episodes of ``policy`` (the expert with a share of
+    uniform random actions: 0, 0.3 or 1)."""
     env = gym.make(env_id)
     expert = load_expert(env_id)
     rng = np.random.default_rng(seed)
@@ -73,31 +83,58 @@ def rollout_rewards(model: BatchIRL, env_id: str, policy: str, episodes: int, se
             act_rows.append(action)
             obs, _, terminated, truncated, _ = env.step(action)
             done = terminated or truncated
-    return float(np.mean(model.learned_reward(np.array(obs_rows), np.array(act_rows))))
+    return np.array(obs_rows), np.array(act_rows)
 
 
-def run_one(env_id: str, n_trajectories: int, seed: int, config: str, episodes: int) -> dict[str, Any]:
-    """Train one model and score the three policies under its learned reward."""
+def default_reward_of(model: BatchIRL) -> LearnedReward:
+    """The reward a default BatchIRL with this model's seed and data would learn: the discriminator on the
+    default contrast, from this model's split, ``pi_0`` and ``phi`` (exactly what ``BatchIRL`` computes)."""
+    assert model.tril is not None and model._feature_map is not None
+    settings = ctr.ContrastSettings()
+    w, _ = ctr.fit_discriminator(
+        ctr.DEFAULT_CONTRAST, model._train, model._val, model.tril.policy, model._feature_map, settings, model.seed
+    )
+    raw = LearnedReward(model._feature_map, w, model.observation_space)
+    transform = fit_reward_transform(raw, model._train)
+    return LearnedReward(
+        model._feature_map, w, model.observation_space, shift=transform["shift"], scale=transform["scale"]
+    )
+
+
+def _row(
+    env_id: str, n: int, seed: int, config: str, model: BatchIRL, reward: Any, steps: dict[str, Any], seconds: float
+) -> dict[str, Any]:
+    rewards = {p: float(np.mean(reward(*steps[p]))) for p in POLICIES}
+    derived = config == "default" and model.contrast is None
+    return {
+        "env": env_id,
+        "n_trajectories": n,
+        "seed": seed,
+        "config": config,
+        "weight_method": "discriminator" if derived else model.weight_method,
+        **{f"reward_{p}": rewards[p] for p in POLICIES},
+        "ranked": rewards["expert"] > rewards["expert_eps0.3"] > rewards["random"],
+        "expert_gt_random": rewards["expert"] > rewards["random"],
+        "best_iteration": "" if derived else model.best_iteration,
+        "iterations": "" if derived else len(model.history) - 1,
+        "train_seconds": "" if derived else seconds,
+        "source": "derived from the paper run" if derived else "run",
+        "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
+
+
+def run_one(env_id: str, n_trajectories: int, seed: int, config: str, episodes: int) -> list[dict[str, Any]]:
+    """Train one model and score the three policies under its learned reward (a ``paper`` run: two rows)."""
     th.set_num_threads(1)
     demos = load_demonstrations(env_id, n_trajectories=n_trajectories, seed=seed)
     began = time.perf_counter()
     model = BatchIRL("MlpPolicy", demos, seed=seed, device="cpu", **CONFIGS[config]).learn()
     seconds = time.perf_counter() - began
-    rewards = {p: rollout_rewards(model, env_id, p, episodes, seed) for p in POLICIES}
-    return {
-        "env": env_id,
-        "n_trajectories": n_trajectories,
-        "seed": seed,
-        "config": config,
-        "weight_method": model.weight_method,
-        **{f"reward_{p}": rewards[p] for p in POLICIES},
-        "ranked": rewards["expert"] > rewards["expert_eps0.3"] > rewards["random"],
-        "expert_gt_random": rewards["expert"] > rewards["random"],
-        "best_iteration": model.best_iteration,
-        "iterations": len(model.history) - 1,
-        "train_seconds": seconds,
-        "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
-    }
+    steps = {p: simulator_steps(env_id, p, episodes, seed) for p in POLICIES}
+    rows = [_row(env_id, n_trajectories, seed, config, model, model.learned_reward, steps, seconds)]
+    if config == "paper":
+        rows.append(_row(env_id, n_trajectories, seed, "default", model, default_reward_of(model), steps, seconds))
+    return rows
 
 
 def _done(path: Path) -> set[tuple[str, int, int, str]]:
@@ -126,13 +163,23 @@ def cost(seed: int = 0) -> dict[str, Any]:
     """Wall time of a default CartPole 10-demonstration run against ``contrast=None``, in one process."""
     th.set_num_threads(1)
     demos = load_demonstrations("CartPole-v1", n_trajectories=10, seed=seed)
-    times = {}
-    for config in ("paper", "default", "paper", "default"):  # interleaved, twice: load drifts on a shared machine
+    times: dict[str, list[float]] = {}
+    models = {}
+    for config in ("paper", "default"):
         began = time.perf_counter()
-        BatchIRL("MlpPolicy", demos, seed=seed, device="cpu", **CONFIGS[config]).learn()
+        models[config] = BatchIRL("MlpPolicy", demos, seed=seed, device="cpu", **CONFIGS[config]).learn()
         times.setdefault(config, []).append(time.perf_counter() - began)
     ratio = float(np.mean(times["default"]) / np.mean(times["paper"]))
-    return {"seconds": times, "ratio_default_over_paper": ratio, "bar": 1.5}
+    obs = demos.flat()["observations"]
+    actions = np.random.default_rng(0).integers(demos.n_actions, size=len(obs))
+    diff = np.abs(default_reward_of(models["paper"])(obs, actions) - models["default"].learned_reward(obs, actions))
+    return {
+        "seconds": times,
+        "ratio_default_over_paper": ratio,
+        "bar": 1.5,
+        "derived_max_abs_diff": float(diff.max()),
+        "iterations": {k: len(m.history) - 1 for k, m in models.items()},
+    }
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -140,7 +187,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--envs", nargs="+", default=list(ENVS))
     parser.add_argument("--n-trajectories", nargs="+", type=int, default=[10, 100])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
-    parser.add_argument("--configs", nargs="+", default=["default", "paper"], choices=list(CONFIGS))
+    parser.add_argument("--configs", nargs="+", default=["paper"], choices=list(CONFIGS))
     parser.add_argument("--episodes", type=int, default=10, help="simulator episodes per policy")
     parser.add_argument("--out", type=Path, default=RESULTS)
     parser.add_argument("--cost", action="store_true", help="measure the wall-time ratio only")
@@ -159,14 +206,14 @@ def main(argv: list[str] | None = None) -> None:
                 for config in args.configs:
                     if (env_id, n, seed, config) in done:
                         continue
-                    row = run_one(env_id, n, seed, config, args.episodes)
+                    rows = run_one(env_id, n, seed, config, args.episodes)
                     new = not path.is_file()
                     with path.open("a", newline="") as handle:
                         writer = csv.DictWriter(handle, fieldnames=FIELDS)
                         if new:
                             writer.writeheader()
-                        writer.writerow(row)
-                    print(json.dumps(row), flush=True)
+                        writer.writerows(rows)
+                    print(json.dumps(rows), flush=True)
     summary = summarise(path)
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(json.dumps(summary))

@@ -427,11 +427,13 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         assert self.tril is not None
         with ckpt.guard(0, "contrast", self._writer):
             ctr.check_contrast(self.contrast)  # a file's "user:NAME" placeholder cannot be learned from
+            if self.weight_method == "discriminator":
+                w, self.contrast_rollouts = ctr.fit_discriminator(
+                    self.contrast, train, val, self.tril.policy, fm, settings, self.seed
+                )
+                return None, w
             rollouts = ctr.rollout_contrast(self.contrast, train, val, self.tril.policy, settings, self.seed)
         self.contrast_rollouts = rollouts
-        if self.weight_method == "discriminator":
-            w, _ = ctr.discriminator_weights(rollouts, train, fm, settings.discriminator_l2)
-            return None, w
         return ctr.contrast_gaps(rollouts, train, fm, self.gamma, settings.horizon), None
 
     def _weights(self) -> MarginSolution:

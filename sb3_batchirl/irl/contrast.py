@@ -35,6 +35,7 @@ __all__ = [
     "check_contrast",
     "contrast_gaps",
     "discriminator_weights",
+    "fit_discriminator",
     "rollout_contrast",
 ]
 
@@ -321,3 +322,21 @@ def discriminator_weights(
     w = theta[:-1]
     norm = float(np.linalg.norm(w))
     return (w / norm if norm > 0 else w), accuracy
+
+
+def fit_discriminator(
+    contrast: Sequence[Any],
+    train: DemonstrationBuffer,
+    val: DemonstrationBuffer,
+    pi0: Any,
+    feature_map: StateActionFeatures,
+    settings: ContrastSettings,
+    seed: int | None,
+) -> tuple[np.ndarray, list[ContrastRollouts]]:
+    """``weight_method="discriminator"`` from scratch: the roll-outs, then the discriminator's unit ``w``.
+
+    It depends on the data split, ``pi_0``, ``phi``, the settings and the seed only (not on any IRL iterate).
+    """
+    rollouts = rollout_contrast(contrast, train, val, pi0, settings, seed)
+    w, _ = discriminator_weights(rollouts, train, feature_map, settings.discriminator_l2)
+    return w, rollouts
