@@ -23,6 +23,7 @@ from sb3_batchirl.data import DemonstrationBuffer
 from sb3_batchirl.dynamics import DynamicsEnsemble, TabularEnsemble
 from sb3_batchirl.features import StateActionFeatures
 from sb3_batchirl.irl import contrast as ctr
+from sb3_batchirl.irl.batch_irl import BATCHIRL_FILE_VERSION
 from sb3_batchirl.irl.feature_expectations import expert_feature_expectations
 from sb3_batchirl.irl.max_margin import max_margin_weights
 
@@ -205,3 +206,89 @@ def test_a_user_policy_is_a_contrast_policy() -> None:
     (roll,) = ctr.rollout_contrast((always_left,), demos, demos, None, settings, seed=0, model=ExactChain())
     assert roll.name == "user:function"  # a saved file holds a user policy by its type name only
     assert (roll.actions == 0).all() and roll.steps.max() == 3
+
+
+# ----- BatchIRL with contrast: the reward users get, pi_0 as a candidate, model files ----------------------------
+TINY: dict[str, Any] = {
+    "n_iterations": 2,
+    "solver_steps": 60,
+    "tril_kwargs": {"max_steps": 200, "eval_interval": 100},
+    "estimator_kwargs": {"max_steps": 120, "eval_interval": 60},
+    "contrast_kwargs": {"n_starts": 200, "horizon": 5},
+}
+
+
+@pytest.fixture(scope="module")
+def mountaincar() -> BatchIRL:
+    demos = load_demonstrations("MountainCar-v0", n_trajectories=4, seed=0)
+    return BatchIRL("MlpPolicy", demos, seed=0, device="cpu", **TINY).learn()
+
+
+def test_learned_reward_is_standardised_with_the_datas_sign(mountaincar: BatchIRL) -> None:
+    assert mountaincar.weight_method == "discriminator" and mountaincar.reward_transform is not None
+    flat = mountaincar._train.flat()
+    reward = mountaincar.learned_reward(flat["observations"], flat["actions"]).astype(np.float64)
+    raw = mountaincar.learned_reward_raw(flat["observations"], flat["actions"]).astype(np.float64)
+    # MountainCar's demonstrations end at the goal: a cost, <= 0 on every demonstration step, of unit std there.
+    assert mountaincar.reward_transform["sign"] == "cost"
+    assert reward.max() == pytest.approx(0.0, abs=1e-5) and reward.std() == pytest.approx(1.0, rel=1e-4)
+    np.testing.assert_allclose(reward, (raw - raw.max()) / raw.std(), rtol=1e-4, atol=1e-4)
+    assert {r.name for r in mountaincar.contrast_rollouts} == set(ctr.DEFAULT_CONTRAST)
+
+
+def test_the_shipped_policy_is_never_below_pi0_by_validation(mountaincar: BatchIRL) -> None:
+    history = mountaincar.history
+    assert mountaincar.best_iteration is not None
+    assert history[mountaincar.best_iteration].val_accuracy >= history[0].val_accuracy
+    demos = load_demonstrations("MountainCar-v0", n_trajectories=4, seed=0)
+    # One solver step leaves the Q-network at its random start: pi_0 beats it, and is what the model ships.
+    weak_kwargs = {**TINY, "solver_steps": 1, "n_iterations": 1, "solver_kwargs": {"behaviour": "none"}}
+    weak = BatchIRL("MlpPolicy", demos, seed=0, device="cpu", **weak_kwargs)
+    weak.learn()
+    assert weak.history[0].val_accuracy > weak.history[1].val_accuracy and weak.best_iteration == 0
+    assert weak.tril is not None and weak.reward_iteration == 1
+    obs = demos.flat()["observations"][:50]
+    np.testing.assert_array_equal(
+        weak.predict(obs, deterministic=True)[0], weak.tril.policy.predict(obs, deterministic=True)[0]
+    )
+
+
+def test_model_files_keep_the_reward_and_old_files_load(mountaincar: BatchIRL, tmp_path: Any) -> None:
+    import json
+    import zipfile
+
+    path = tmp_path / "model.zip"
+    mountaincar.save(path)
+    loaded = BatchIRL.load(path, device="cpu")
+    obs = mountaincar._train.flat()["observations"][:64]
+    acts = np.zeros(64, dtype=np.int64)
+    np.testing.assert_array_equal(loaded.learned_reward(obs, acts), mountaincar.learned_reward(obs, acts))
+    assert loaded.contrast == ctr.DEFAULT_CONTRAST and loaded.best_iteration == mountaincar.best_iteration
+    with zipfile.ZipFile(path) as archive:
+        members = {name: archive.read(name) for name in archive.namelist()}
+    header = json.loads(members["header.json"])
+    for version, expect in ((BATCHIRL_FILE_VERSION + 1, "newer"), (None, "old")):
+        old = dict(header)
+        if version is None:  # a file from before contrast: v1, no transform, the paper's loop
+            for key in ("batchirl_version", "reward_transform"):
+                old.pop(key)
+            old["hyperparameters"] = {
+                k: v for k, v in header["hyperparameters"].items() if k not in ("contrast", "contrast_kwargs")
+            }
+            old["hyperparameters"]["weight_method"] = "max_margin"
+            old["best_iteration"] = 1
+        else:
+            old["batchirl_version"] = version
+        target = tmp_path / f"{expect}.zip"
+        with zipfile.ZipFile(target, "w") as archive:
+            for name, data in {**members, "header.json": json.dumps(old).encode()}.items():
+                archive.writestr(name, data)
+        if expect == "newer":
+            with pytest.raises(ValueError, match="newer than this sb3_batchirl reads"):
+                BatchIRL.load(target, device="cpu")
+            continue
+        v1 = BatchIRL.load(target, device="cpu")
+        assert v1.contrast is None and v1.reward_transform is None
+        with pytest.warns(UserWarning, match="no reward transform"):
+            reward = v1.learned_reward
+        np.testing.assert_array_equal(reward(obs, acts), v1.learned_reward_raw(obs, acts))

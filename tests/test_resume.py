@@ -295,7 +295,8 @@ def test_nan_names_component_and_iteration_and_keeps_checkpoint(
     with pytest.MonkeyPatch.context() as patch:
         poison(patch)
         with pytest.raises(FloatingPointError, match=rf"BatchIRL iteration {iteration}, {component}: ") as info:
-            make(demos).learn(checkpoint_path=path)  # set per learn() call here, by the constructor elsewhere
+            qp = {"weight_method": "max_margin"} if component == "QP" else {}  # the default weight step is no QP
+            make(demos, **qp).learn(checkpoint_path=path)  # set per learn() call here, by the constructor elsewhere
     if kept is None:
         assert "no checkpoint was written" in str(info.value) and not path.exists()
         return
