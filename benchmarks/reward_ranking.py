@@ -40,7 +40,7 @@ ENVS = ("CartPole-v1", "MountainCar-v0", "Acrobot-v1")
 #: Named BatchIRL configurations: the new defaults, the paper's loop, and the QP with contrast constraints.
 CONFIGS: dict[str, dict[str, Any]] = {
     "default": {},
-    "paper": {"contrast": None},
+    "paper": {"contrast": None, "weight_method": "max_margin"},
     "max_margin_contrast": {"weight_method": "max_margin"},
 }
 POLICIES = ("expert", "expert_eps0.3", "random")

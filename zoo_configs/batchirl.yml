@@ -21,7 +21,10 @@ default:
   delta: 0.0                   # stop when the validation action error is below delta
   accuracy_change_tol: 0.05    # stop when validation accuracy changes by < 5% between two IRL policies
   # the loop's parts
-  weight_method: max_margin    # the QP `min ||w||^2 s.t. w.(mu_E - mu_j) >= 1`, or `projection`
+  weight_method: discriminator # logistic regression on phi(s, a), expert vs contrast; `max_margin` (the QP
+                               # `min ||w||^2 s.t. w.(mu_E - mu_j) >= 1`, with contrast rows), or `projection`
+  contrast: [random, "pi0:0.5", "pi0:0.25"]  # rolled out in a dynamics ensemble; null (+ max_margin): the paper
+  contrast_kwargs: {}          # horizon 10, n_starts 1000, n_members 5, disagreement_quantile 0.99, ...
   estimator: dsfn              # off-policy mu: `dsfn` (the paper) or `lstd_mu` (baseline)
   features: tril               # phi: `tril` (learned, the paper) or `handmade` (baseline)
   solver_steps: 3000           # offline Double DQN gradient steps per IRL iteration

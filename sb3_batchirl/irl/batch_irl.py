@@ -44,7 +44,6 @@ from sb3_batchirl.tril.tril import TRIL
 
 SelfBatchIRL = TypeVar("SelfBatchIRL", bound="BatchIRL")
 WEIGHT_METHODS = ("max_margin", "projection", "discriminator")
-DEFAULT_WEIGHT_METHOD = "discriminator"  # chosen by benchmarks/reward_ranking.py (see its results)
 BATCHIRL_FILE_VERSION = 2  # 2: contrast settings, reward_transform, pi_0 as a candidate (best_iteration may be 0)
 _ESTIMATOR_NAMES = {"dsfn": "DSFN", "lstd_mu": "LSTD-mu"}  # component names in NaN/inf errors
 
@@ -74,7 +73,10 @@ def _check_contrast_choice(weight_method: str, contrast: Any, contrast_kwargs: A
     checked = ctr.check_contrast(contrast, allow_saved_users=True)
     ctr.ContrastSettings.from_kwargs(contrast_kwargs)
     if weight_method == "discriminator" and checked is None:
-        raise ValueError("weight_method='discriminator' needs contrast policies: pass contrast=[...], not None")
+        raise ValueError(
+            "weight_method='discriminator' needs contrast policies: pass contrast=[...], or, for the paper's loop, "
+            "contrast=None with weight_method='max_margin'"
+        )
     if weight_method == "projection" and checked is not None:
         raise ValueError("weight_method='projection' does not use contrast policies: pass contrast=None")
     return checked
@@ -101,10 +103,10 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
     :param weight_method: ``"discriminator"`` (a logistic regression on ``phi(s, a)``, the expert against the
         contrast roll-outs, so ``R_w`` stays linear in ``phi``), ``"max_margin"`` (the QP over all earlier
         policies, plus a constraint per contrast policy when ``contrast`` is set) or ``"projection"`` (Abbeel &
-        Ng; no contrast). None (default): ``DEFAULT_WEIGHT_METHOD`` with contrast, ``"max_margin"`` without
+        Ng; no contrast). The default, chosen by ``benchmarks/reward_ranking.py``, is the discriminator
     :param contrast: contrast policies rolled out in a dynamics ensemble fitted on the demonstrations
         (:mod:`sb3_batchirl.irl.contrast`): ``"random"``, ``"pi0:EPS"`` (TRIL's ``pi_0`` with a share ``EPS`` of
-        uniform random actions) or any policy object; None is the paper's loop (``weight_method="max_margin"``)
+        uniform random actions) or any policy object; None with ``weight_method="max_margin"`` is the paper's loop
     :param contrast_kwargs: :class:`~sb3_batchirl.irl.contrast.ContrastSettings` (horizon, starts, ensemble size,
         stopping quantile, discriminator L2)
     :param estimator: ``"dsfn"`` (the paper) or ``"lstd_mu"`` (the LSTD-mu baseline in the same loop)
@@ -140,7 +142,7 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         epsilon: float = 0.1,
         delta: float = 0.0,
         accuracy_change_tol: float = 0.05,
-        weight_method: str | None = None,
+        weight_method: str = "discriminator",
         contrast: Sequence[Any] | None = ctr.DEFAULT_CONTRAST,
         contrast_kwargs: dict[str, Any] | None = None,
         estimator: str = "dsfn",
@@ -157,8 +159,6 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         checkpoint_path: str | os.PathLike[str] | None = None,
         _init_setup_model: bool = True,
     ) -> None:
-        if weight_method is None:  # the default: the discriminator with contrast, the paper's QP without
-            weight_method = "max_margin" if contrast is None else DEFAULT_WEIGHT_METHOD
         _check_choices_and_tolerances(policy, weight_method, estimator, features, epsilon, delta, accuracy_change_tol)
         self.contrast = _check_contrast_choice(weight_method, contrast, contrast_kwargs)
         self.contrast_kwargs = dict(contrast_kwargs or {})
