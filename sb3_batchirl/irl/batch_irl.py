@@ -68,20 +68,6 @@ def _check_choices_and_tolerances(
             raise ValueError(f"{name} must be >= 0, got {value}")
 
 
-def _check_contrast_choice(weight_method: str, contrast: Any, contrast_kwargs: Any) -> tuple[Any, ...] | None:
-    """The checked contrast entries; refuse combinations that would silently ignore them or need them."""
-    checked = ctr.check_contrast(contrast, allow_saved_users=True)
-    ctr.ContrastSettings.from_kwargs(contrast_kwargs)
-    if weight_method == "discriminator" and checked is None:
-        raise ValueError(
-            "weight_method='discriminator' needs contrast policies: pass contrast=[...], or, for the paper's loop, "
-            "contrast=None with weight_method='max_margin'"
-        )
-    if weight_method == "projection" and checked is not None:
-        raise ValueError("weight_method='projection' does not use contrast policies: pass contrast=None")
-    return checked
-
-
 class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
     """Truly batch apprenticeship learning: a reward ``R_w = w . phi(s, a)`` and its policy, from demonstrations only.
 
@@ -160,7 +146,7 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         _init_setup_model: bool = True,
     ) -> None:
         _check_choices_and_tolerances(policy, weight_method, estimator, features, epsilon, delta, accuracy_change_tol)
-        self.contrast = _check_contrast_choice(weight_method, contrast, contrast_kwargs)
+        self.contrast = ctr.check_contrast_choice(weight_method, contrast, contrast_kwargs)
         self.contrast_kwargs = dict(contrast_kwargs or {})
         if not 0.0 < validation_fraction < 1.0 or not 0.0 <= gamma < 1.0 or n_iterations < 1 or solver_steps < 1:
             raise ValueError("need 0 < validation_fraction < 1, 0 <= gamma < 1, n_iterations >= 1, solver_steps >= 1")
@@ -420,21 +406,23 @@ class BatchIRL(OfflineLearnMixin, BaseAlgorithm):
         """Roll the contrast policies out in a fitted ensemble: the QP's rows or the discriminator's ``w``.
 
         Private generators only (the global RNGs are untouched), so a resumed run rebuilds exactly this."""
-        self.contrast_rollouts = []
         if self.contrast is None:
+            self.contrast_rollouts = []
             return None, None
-        settings = ctr.ContrastSettings.from_kwargs(self.contrast_kwargs)
         assert self.tril is not None
         with ckpt.guard(0, "contrast", self._writer):
-            ctr.check_contrast(self.contrast)  # a file's "user:NAME" placeholder cannot be learned from
-            if self.weight_method == "discriminator":
-                w, self.contrast_rollouts = ctr.fit_discriminator(
-                    self.contrast, train, val, self.tril.policy, fm, settings, self.seed
-                )
-                return None, w
-            rollouts = ctr.rollout_contrast(self.contrast, train, val, self.tril.policy, settings, self.seed)
-        self.contrast_rollouts = rollouts
-        return ctr.contrast_gaps(rollouts, train, fm, self.gamma, settings.horizon), None
+            gaps, w, self.contrast_rollouts = ctr.weight_step_inputs(
+                self.contrast,
+                self.contrast_kwargs,
+                self.weight_method,
+                train,
+                val,
+                self.tril.policy,
+                fm,
+                self.gamma,
+                self.seed,
+            )
+        return gaps, w
 
     def _weights(self) -> MarginSolution:
         mus = np.array([row.mu for row in self.history])

@@ -33,10 +33,12 @@ __all__ = [
     "ContrastRollouts",
     "ContrastSettings",
     "check_contrast",
+    "check_contrast_choice",
     "contrast_gaps",
     "discriminator_weights",
     "fit_discriminator",
     "rollout_contrast",
+    "weight_step_inputs",
 ]
 
 #: Uniform random and ``pi_0`` with half and a quarter of its actions random (the prototype's contrast).
@@ -340,3 +342,41 @@ def fit_discriminator(
     rollouts = rollout_contrast(contrast, train, val, pi0, settings, seed)
     w, _ = discriminator_weights(rollouts, train, feature_map, settings.discriminator_l2)
     return w, rollouts
+
+
+def check_contrast_choice(weight_method: str, contrast: Any, contrast_kwargs: Any) -> tuple[Any, ...] | None:
+    """BatchIRL's checked contrast entries; refuses combinations that would ignore them or need them."""
+    checked = check_contrast(contrast, allow_saved_users=True)
+    ContrastSettings.from_kwargs(contrast_kwargs)
+    if weight_method == "discriminator" and checked is None:
+        raise ValueError(
+            "weight_method='discriminator' needs contrast policies: pass contrast=[...], or, for the paper's loop, "
+            "contrast=None with weight_method='max_margin'"
+        )
+    if weight_method == "projection" and checked is not None:
+        raise ValueError("weight_method='projection' does not use contrast policies: pass contrast=None")
+    return checked
+
+
+def weight_step_inputs(
+    contrast: Sequence[Any],
+    contrast_kwargs: dict[str, Any],
+    weight_method: str,
+    train: DemonstrationBuffer,
+    val: DemonstrationBuffer,
+    pi0: Any,
+    feature_map: StateActionFeatures,
+    gamma: float,
+    seed: int | None,
+) -> tuple[np.ndarray | None, np.ndarray | None, list[ContrastRollouts]]:
+    """What BatchIRL's weight step needs from the contrast: ``(QP rows or None, discriminator w or None, roll-outs)``.
+
+    Private generators only (the global RNGs are untouched), so a resumed run rebuilds exactly this.
+    """
+    check_contrast(contrast)  # a saved file's "user:NAME" placeholder cannot be learned from
+    settings = ContrastSettings.from_kwargs(contrast_kwargs)
+    if weight_method == "discriminator":
+        w, rollouts = fit_discriminator(contrast, train, val, pi0, feature_map, settings, seed)
+        return None, w, rollouts
+    rollouts = rollout_contrast(contrast, train, val, pi0, settings, seed)
+    return contrast_gaps(rollouts, train, feature_map, gamma, settings.horizon), None, rollouts
