@@ -116,7 +116,10 @@ def test_float_tags_become_ints_where_ints_are_wanted(tmp_path: Path) -> None:
         (["estimator_kwargs.residual:3"], r"'residual' must be of type bool \| None"),
         (["tril_kwargs:[1, 2]"], r"'tril_kwargs' must be of type dict"),
         (["solver_kwargs.learning_rate:fast"], r"'learning_rate' must not be a string"),
-        (["weight_method:qp"], r"weight_method must be one of \['max_margin', 'projection', 'discriminator'\], got 'qp'"),
+        (
+            ["weight_method:qp"],
+            r"weight_method must be one of \['max_margin', 'projection', 'discriminator'\], got 'qp'",
+        ),
         (["estimator_kwargs.mode:fast"], r"estimator_kwargs.mode must be one of \['plain', 'robust'\]"),
         (["solver_kwargs.behaviour:iql"], r"solver_kwargs.behaviour must be one of \['bcq', 'cql', 'none'\]"),
         (["policy:CnnPolicy"], r"policy must be one of \['MlpPolicy'\]"),

@@ -82,8 +82,8 @@ class ContrastSettings:
         q, l2 = settings.disagreement_quantile, settings.discriminator_l2
         if isinstance(q, bool) or not isinstance(q, int | float) or not 0.0 < q <= 1.0:
             raise ValueError(f"contrast_kwargs['disagreement_quantile'] must be in (0, 1], got {q!r}")
-        if isinstance(l2, bool) or not isinstance(l2, int | float) or not l2 >= 0.0:
-            raise ValueError(f"contrast_kwargs['discriminator_l2'] must be a number >= 0, got {l2!r}")
+        if isinstance(l2, bool) or not isinstance(l2, int | float) or not 0.0 <= l2 < float("inf"):
+            raise ValueError(f"contrast_kwargs['discriminator_l2'] must be a finite number >= 0, got {l2!r}")
         return settings
 
 
