@@ -105,7 +105,7 @@ def _row(
     env_id: str, n: int, seed: int, config: str, model: BatchIRL, reward: Any, steps: dict[str, Any], seconds: float
 ) -> dict[str, Any]:
     rewards = {p: float(np.mean(reward(*steps[p]))) for p in POLICIES}
-    derived = config == "default" and model.contrast is None
+    derived = config == "default" and model.contrast is None  # a paper run's model: the default reward derived
     return {
         "env": env_id,
         "n_trajectories": n,
@@ -137,6 +137,15 @@ def run_one(env_id: str, n_trajectories: int, seed: int, config: str, episodes: 
     return rows
 
 
+def _append(path: Path, rows: list[dict[str, Any]]) -> None:
+    new = not path.is_file()
+    with path.open("a", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=FIELDS)
+        if new:
+            writer.writeheader()
+        writer.writerows(rows)
+
+
 def _done(path: Path) -> set[tuple[str, int, int, str]]:
     if not path.is_file():
         return set()
@@ -159,8 +168,9 @@ def summarise(path: Path) -> dict[str, Any]:
     return summary
 
 
-def cost(seed: int = 0) -> dict[str, Any]:
-    """Wall time of a default CartPole 10-demonstration run against ``contrast=None``, in one process."""
+def cost(seed: int = 0, episodes: int = 10) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """Wall time of a default CartPole 10-demonstration run against ``contrast=None``, in one process, and the
+    ranking rows of both models (the default one a real run)."""
     th.set_num_threads(1)
     demos = load_demonstrations("CartPole-v1", n_trajectories=10, seed=seed)
     times: dict[str, list[float]] = {}
@@ -173,13 +183,15 @@ def cost(seed: int = 0) -> dict[str, Any]:
     obs = demos.flat()["observations"]
     actions = np.random.default_rng(0).integers(demos.n_actions, size=len(obs))
     diff = np.abs(default_reward_of(models["paper"])(obs, actions) - models["default"].learned_reward(obs, actions))
+    steps = {p: simulator_steps("CartPole-v1", p, episodes, seed) for p in POLICIES}
+    rows = [_row("CartPole-v1", 10, seed, c, m, m.learned_reward, steps, times[c][0]) for c, m in models.items()]
     return {
         "seconds": times,
         "ratio_default_over_paper": ratio,
         "bar": 1.5,
         "derived_max_abs_diff": float(diff.max()),
         "iterations": {k: len(m.history) - 1 for k, m in models.items()},
-    }
+    }, rows
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -193,12 +205,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--cost", action="store_true", help="measure the wall-time ratio only")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
+    path = args.out / "runs.csv"
     if args.cost:
-        result = cost()
+        result, rows = cost(episodes=args.episodes)
         (args.out / "cost.json").write_text(json.dumps(result, indent=2) + "\n")
+        _append(path, rows)
         print(json.dumps(result))
         return
-    path = args.out / "runs.csv"
     done = _done(path)
     for seed in args.seeds:  # seed-major: every cell gets its first seeds before any gets its last
         for env_id in args.envs:
@@ -207,12 +220,7 @@ def main(argv: list[str] | None = None) -> None:
                     if (env_id, n, seed, config) in done:
                         continue
                     rows = run_one(env_id, n, seed, config, args.episodes)
-                    new = not path.is_file()
-                    with path.open("a", newline="") as handle:
-                        writer = csv.DictWriter(handle, fieldnames=FIELDS)
-                        if new:
-                            writer.writeheader()
-                        writer.writerows(rows)
+                    _append(path, rows)
                     print(json.dumps(rows), flush=True)
     summary = summarise(path)
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

@@ -55,6 +55,11 @@ class ContrastSettings:
     :param dynamics_features: random features of each ensemble member
     :param disagreement_quantile: a roll-out stops once the ensemble disagrees more than on this quantile of the
         held-out demonstrations (pessimism); 1.0 uses their largest disagreement
+    :param disagreement_floor: ... or than this many standard deviations of the data's one-step state change,
+        whichever is larger. Measured (CartPole, MountainCar): the held-out quantile alone is tiny on such regular
+        data, stops most random roll-outs after one step, and the contrast then lacks the states where a random
+        policy fails (the random policy outranked the expert with 30% random actions on CartPole); with the floor
+        at 1 the ranking held on both
     :param discriminator_l2: L2 penalty of the logistic discriminator (``weight_method="discriminator"``)
     """
 
@@ -63,6 +68,7 @@ class ContrastSettings:
     n_members: int = 5
     dynamics_features: int = 256
     disagreement_quantile: float = 0.99
+    disagreement_floor: float = 1.0
     discriminator_l2: float = 1e-3
 
     @classmethod
@@ -79,6 +85,11 @@ class ContrastSettings:
             minimum = 2 if name == "n_members" else 1
             if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
                 raise ValueError(f"contrast_kwargs['{name}'] must be an integer >= {minimum}, got {value!r}")
+        floor = settings.disagreement_floor
+        if isinstance(floor, bool) or not isinstance(floor, int | float) or not floor >= 0.0:
+            raise ValueError(
+                f"contrast_kwargs['disagreement_floor'] must be a number >= 0 (inf: never stop), got {floor!r}"
+            )
         q, l2 = settings.disagreement_quantile, settings.discriminator_l2
         if isinstance(q, bool) or not isinstance(q, int | float) or not 0.0 < q <= 1.0:
             raise ValueError(f"contrast_kwargs['disagreement_quantile'] must be in (0, 1], got {q!r}")
@@ -200,7 +211,8 @@ def rollout_contrast(
     held_out = val.flat()
     _, _, calibration = model.step(held_out["observations"], held_out["actions"], rng)
     finite = calibration[np.isfinite(calibration)]
-    threshold = float(np.quantile(finite, settings.disagreement_quantile)) if finite.size else np.inf
+    quantile = float(np.quantile(finite, settings.disagreement_quantile)) if finite.size else 0.0
+    threshold = max(quantile, float(settings.disagreement_floor))
     flat = train.flat()
     starts = rng.integers(train.n_transitions, size=settings.n_starts)
     out = []
