@@ -89,15 +89,22 @@ def simulator_steps(env_id: str, policy: str, episodes: int, seed: int) -> tuple
 def default_reward_of(model: BatchIRL) -> LearnedReward:
     """The reward a default BatchIRL with this model's seed and data would learn: the discriminator on the
     default contrast, from this model's split, ``pi_0`` and ``phi`` (exactly what ``BatchIRL`` computes)."""
-    assert model.tril is not None and model._feature_map is not None
+    train, val = model.run_state.train, model.run_state.val
+    assert model.tril is not None and model.feature_map is not None and train is not None and val is not None
     settings = ctr.ContrastSettings()
     w, _ = ctr.fit_discriminator(
-        ctr.DEFAULT_CONTRAST, model._train, model._val, model.tril.policy, model._feature_map, settings, model.seed
+        ctr.DEFAULT_CONTRAST,
+        train,
+        val,
+        model.tril.policy,
+        model.feature_map,
+        settings,
+        model.seed,
     )
-    raw = LearnedReward(model._feature_map, w, model.observation_space)
-    transform = fit_reward_transform(raw, model._train)
+    raw = LearnedReward(model.feature_map, w, model.observation_space)
+    transform = fit_reward_transform(raw, train)
     return LearnedReward(
-        model._feature_map, w, model.observation_space, shift=transform["shift"], scale=transform["scale"]
+        model.feature_map, w, model.observation_space, shift=transform["shift"], scale=transform["scale"]
     )
 
 

@@ -227,7 +227,7 @@ def mountaincar() -> BatchIRL:
 
 def test_learned_reward_is_standardised_with_the_datas_sign(mountaincar: BatchIRL) -> None:
     assert mountaincar.weight_method == "discriminator" and mountaincar.reward_transform is not None
-    flat = mountaincar._train.flat()
+    flat = mountaincar.run_state.train.flat()
     reward = mountaincar.learned_reward(flat["observations"], flat["actions"]).astype(np.float64)
     raw = mountaincar.learned_reward_raw(flat["observations"], flat["actions"]).astype(np.float64)
     # MountainCar's demonstrations end at the goal: a cost, <= 0 on every demonstration step, of unit std there.
@@ -261,7 +261,7 @@ def test_model_files_keep_the_reward_and_old_files_load(mountaincar: BatchIRL, t
     path = tmp_path / "model.zip"
     mountaincar.save(path)
     loaded = BatchIRL.load(path, device="cpu")
-    obs = mountaincar._train.flat()["observations"][:64]
+    obs = mountaincar.run_state.train.flat()["observations"][:64]
     acts = np.zeros(64, dtype=np.int64)
     np.testing.assert_array_equal(loaded.learned_reward(obs, acts), mountaincar.learned_reward(obs, acts))
     assert loaded.contrast == ctr.DEFAULT_CONTRAST and loaded.best_iteration == mountaincar.best_iteration
