@@ -16,6 +16,7 @@ import torch as th
 
 from sb3_batchirl.features import RFF_GAMMAS, STATE_FEATURES, feature_map_from_config
 from sb3_batchirl.irl.checkpoint import _is_int, parse_history
+from sb3_batchirl.irl.reward_transform import parse_reward_transform
 from sb3_batchirl.tril.tril import TRIL
 
 if TYPE_CHECKING:
@@ -33,9 +34,11 @@ def restore_model_file(model: BatchIRL, header: dict[str, Any], tensors: dict[st
     run = model.run_state
     run.history = parse_history(header["history"])
     best = header["best_iteration"]
-    if best is not None and not (_is_int(best) and 1 <= best < len(run.history)):
-        raise ValueError(f"best_iteration {best!r} is not an IRL iteration of the history")
+    first = 0 if header.get("batchirl_version", 1) >= 2 else 1  # from v2, TRIL's pi_0 (0) may be the chosen policy
+    if best is not None and not (_is_int(best) and first <= best < len(run.history) and len(run.history) > 1):
+        raise ValueError(f"best_iteration {best!r} is not an iteration of the history")
     run.best_iteration = best
+    model.reward_transform = parse_reward_transform(header.get("reward_transform"))
     run.mu_expert = None if header["mu_expert"] is None else np.asarray(header["mu_expert"], dtype=np.float64)
     run.iterate_states = [tensors[f"iterate_{i}"] for i in range(1, len(run.history))]
     if header["tril"] is not None:
