@@ -70,7 +70,9 @@ def test_same_as_the_original_until_it_ends_then_never_terminates(env_id: str) -
         goal = original[-1][1]
         for _, nxt, reward, _, _, info in fixed[len(original) :]:
             np.testing.assert_array_equal(nxt, goal)
-            assert reward == 0.0 and info == {"task_reward": 0.0, "task_ended": True}
+            # Only our keys: rl_zoo3, once imported in the process, patches TimeLimit to add "TimeLimit.truncated".
+            ours = {key: info[key] for key in ("task_reward", "task_ended")}
+            assert reward == 0.0 and ours == {"task_reward": 0.0, "task_ended": True}
 
 
 @pytest.mark.parametrize(
