@@ -64,3 +64,12 @@ def test_block_in_a_list_item_keeps_its_indent(tmp_path: Path, monkeypatch: pyte
     monkeypatch.setattr(gen, "TEXT", tmp_path)
     (tmp_path / "page.md").write_text("- item\n  <!-- gen: fact -->\n")
     assert gen.render("page").endswith("- item\n  first line\n  second line\n")
+
+
+def test_later_pages_hold_the_numbers_of_the_result_files() -> None:
+    """The scale page's 1e6 wall time and the ranking page's count of default models come from their files."""
+    gen = _gen_results()
+    idle = gen._load("scale/scale_1e6_idle.json")["rows"][0]
+    assert f"| {idle['learn_seconds']:.1f} s |" in gen.render("scale")
+    default = gen._load("reward_ranking/summary.json")["default"]
+    assert f"in {default['ranked']} of {default['models']} models" in gen.render("reward_ranking")

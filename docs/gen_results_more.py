@@ -1,0 +1,254 @@
+"""The results pages of the smaller and later benchmarks, imported by ``gen_results.py``.
+
+Each page function takes the ``gen_results`` module (its loaders and table helpers, bound to its paths) and returns
+the page's blocks; :func:`pages` binds them. ``gen_results.py`` documents the marker format and the commands.
+"""
+
+from __future__ import annotations
+
+import statistics
+from collections.abc import Callable
+from functools import partial
+from types import ModuleType
+from typing import Any
+
+Blocks = dict[str, str]
+
+# Which reward each configuration of benchmarks.reward_ranking reads.
+RANKING_CONFIGS = {
+    "default": 'the new default (`weight_method="discriminator"`, default contrast)',
+    "paper": "the paper's loop (`contrast=None`, max-margin)",
+    "max_margin_contrast": "max-margin weights with the default contrast",
+}
+
+
+def _env_versions(env: dict[str, Any]) -> str:
+    """The hardware and versions a result file's ``environment`` records."""
+    hardware = f"{env['machine']} CPU, {env['cpu_count']} cores, no GPU, one torch thread"
+    return f"Hardware: {hardware}. Versions: torch {env['torch']}; the file records no other versions."
+
+
+def bcq_support(g: ModuleType) -> Blocks:
+    """The share of held-out states where BCQ's mask keeps exactly one action."""
+    data = g._load("bcq_support.json")
+    groups: dict[tuple[str, int, float], list[dict[str, Any]]] = {}
+    for r in data["rows"]:
+        groups.setdefault((r["env"], r["n_trajectories"], r["threshold"]), []).append(r)
+    rows = []
+    for (env, n, thr), rs in sorted(groups.items()):
+        one = statistics.mean(r["one_action"] for r in rs)
+        kept = statistics.mean(r["mean_kept"] for r in rs)
+        rows.append([env, n, thr, len(rs), f"{100 * one:.0f}%", f"{kept:.2f} of {rs[0]['n_actions']}"])
+    header = ["env", "trajectories", "threshold", "seeds", "states with one action kept", "actions kept, mean"]
+    return {"table": g._table(header, rows), "files": g._files("bcq_support.json"), "versions": g._versions(None)}
+
+
+def dsfn_iterates(g: ModuleType) -> Blocks:
+    """DSFN's error on one run's iterates with data rows, TRIL's model rows and the simulator's rows."""
+    blocks: Blocks = {}
+    files = sorted(p.name for p in (g.RESULTS / "dsfn_iterates").glob("*.json"))
+    parts = []
+    for name in files:
+        d = g._load(f"dsfn_iterates/{name}")
+        policies = list(next(iter(d["errors"].values())))
+        rows = [[variant] + [g._pct(errs[p]) for p in policies] for variant, errs in d["errors"].items()]
+        per_start = [
+            [i, g._pct(err), sim, "yes" if term else "no", logged]
+            for i, (err, sim, term, logged) in enumerate(
+                zip(d["worst_per_start"], d["worst_sim_lengths"], d["worst_sim_terminated"], d["data_lengths"])
+            )
+        ]
+        parts.append(
+            f"## {d['env']}, seed {d['seed']}, {d['n_trajectories']} trajectories\n\n"
+            + g._table(["DSFN variant", *policies], rows)
+            + f"\n\nThe worst policy, `{d['worst']}`, start state by start state (`data` variant):\n\n"
+            + g._table(["start", "error", "simulated steps", "simulated episode terminated", "logged steps"], per_start)
+        )
+    blocks["runs"] = "\n\n".join(parts)
+    blocks["files"] = g._files(*(f"dsfn_iterates/{n}" for n in files))
+    blocks["versions"] = g._versions(None)
+    return blocks
+
+
+def reward_ranking(g: ModuleType) -> Blocks:
+    """Mean learned reward per step of the expert, the expert with 30% random actions and a uniform random policy."""
+    runs = g._rows("reward_ranking/runs.csv")
+    rows = [
+        [
+            r["env"],
+            r["n_trajectories"],
+            r["seed"],
+            f"`{r['config']}`",
+            f"{float(r['reward_expert']):.3f}",
+            f"{float(r['reward_expert_eps0.3']):.3f}",
+            f"{float(r['reward_random']):.3f}",
+            "yes" if r["ranked"] == "True" else "no",
+            "run" if r["source"] == "run" else "derived from the `paper` run",
+        ]
+        for r in sorted(runs, key=lambda r: (r["config"], r["env"], int(r["seed"])))
+    ]
+    header = ["env", "demos", "seed", "config", "expert", "expert, 30% random", "uniform random", "ranked", "source"]
+    summary = g._load("reward_ranking/summary.json")
+    bar = []
+    for config, s in summary.items():
+        envs = sorted({r["env"] for r in runs if r["config"] == config})
+        bar.append(
+            f"- `{config}`, {RANKING_CONFIGS.get(config, config)}: expert > 30%-random > random in {s['ranked']} of "
+            f"{s['models']} models ({', '.join(envs)}); expert > random in {s['expert_gt_random']} of {s['models']}."
+        )
+    cost = g._load("reward_ranking/cost.json")
+    paper_s, default_s = statistics.mean(cost["seconds"]["paper"]), statistics.mean(cost["seconds"]["default"])
+    cost_line = (
+        f"A default CartPole-v1 10-demonstration run took {default_s:.0f} s against {paper_s:.0f} s for "
+        f"`contrast=None` ({cost['ratio_default_over_paper']:.2f}x; the bar is at most {cost['bar']}x), and the "
+        f"reward derived from the `contrast=None` run differs from the default run's by at most "
+        f"{cost['derived_max_abs_diff']:g}."
+    )
+    return {
+        "table": g._table(header, rows),
+        "bar": "\n".join(bar),
+        "cost": cost_line,
+        "files": g._files("reward_ranking/runs.csv", "reward_ranking/summary.json", "reward_ranking/cost.json"),
+        "versions": g._versions(None),
+    }
+
+
+def dsfn_intervals(g: ModuleType) -> Blocks:
+    """DSFN's nominal-90% intervals and support score against Monte Carlo."""
+    s = g._load("dsfn_intervals/summary.json")
+    classes = [
+        [k, f"{100 * v:.0f}%", f"{100 * s['warned_by_class'][k]:.0f}%"] for k, v in s["coverage_by_class"].items()
+    ]
+    taus = [
+        [key, len(v), ", ".join(f"{t:.2f}" for t in v), "holds" if min(v) >= 0.8 else "fails"]
+        for key, v in sorted(s["kendall_tau"].items())
+    ]
+    cases = []
+    for name in s["cases"]:
+        env, n, seed = name.split("/")
+        d = g._load(f"dsfn_intervals/{env}_n{n}_{seed}.json")
+        support = [r["support"] for r in d["rows"]]
+        cases.append([env, n, seed.removeprefix("seed"), len(d["rows"]), f"{min(support):.3f}", f"{max(support):.3f}"])
+    pooled = s["coverage_pooled"]
+    at100 = [t for key, v in s["kendall_tau"].items() if key.endswith("/100") for t in v]
+    bar = (
+        f"- Coverage >= 85% pooled: {100 * pooled:.0f}% over {len(s['cases'])} cases: "
+        f"{'holds' if pooled >= 0.85 else 'fails'}.\n"
+        f"- Kendall tau >= 0.8 at 100 demonstrations: {', '.join(f'{t:.2f}' for t in at100)}: "
+        f"{'holds' if at100 and min(at100) >= 0.8 else 'fails'}."
+    )
+    accuracy = (
+        f"DSFN's largest relative error on the expert is {g._pct(s['expert_rel_err_max'])}; on the "
+        f"{s['tight_rows']} rows whose interval is tight it is {g._pct(s['tight_rel_err_max'])} at most "
+        f"({100 * s['tight_within_10pct']:.0f}% within 10%). Interval width and support fall monotonically with the "
+        f"share of random actions in {100 * s['monotone_width']:.0f}% / {100 * s['monotone_support']:.0f}% of "
+        f"cases. The interval costs {s['cost_ratio_median']:.4f}x the time of `evaluate` without it (median; "
+        f"worst {s['cost_ratio_max']:.4f}x)."
+    )
+    files = [f"dsfn_intervals/{c[0]}_n{c[1]}_seed{c[2]}.json" for c in cases]
+    return {
+        "bar": bar,
+        "classes": g._table(["policy class", "coverage", "LowSupportWarning fired"], classes),
+        "tau": g._table(["env / demos", "seeds", "Kendall tau", "tau >= 0.8"], taus),
+        "accuracy": accuracy,
+        "cases": g._table(["env", "demos", "seed", "policies", "support, lowest", "support, highest"], cases),
+        "files": g._files("dsfn_intervals/summary.json", *files),
+        "versions": g._versions(None),
+    }
+
+
+def scale(g: ModuleType) -> Blocks:
+    """BatchIRL's time, memory and score on CartPole data tiled to 1e6 transitions."""
+    d, idle = g._load("scale/scale.json"), g._load("scale/scale_1e6_idle.json")
+
+    def cells(r: dict[str, Any]) -> list[Any]:
+        cpu = r.get("learn_cpu_seconds")
+        return [f"{r['transitions']:,}", r["trajectories"], "not recorded" if cpu is None else f"{cpu:.0f} s"]
+
+    rows = [[*cells(r), f"{r['peak_rss_mb']:,.0f} MB", f"{r['score']:.3f}"] for r in d["rows"]]
+    r = idle["rows"][0]
+    idle_row = [
+        f"{r['transitions']:,}",
+        r["trajectories"],
+        f"{r['learn_seconds']:.1f} s",
+        f"{r['learn_cpu_seconds']:.1f} s",
+        f"{r['peak_rss_mb']:,.0f} MB",
+        f"{r['score']:.3f}",
+    ]
+    ok = r["learn_seconds"] <= 240 and r["peak_rss_mb"] <= 2000
+    m = d["memory_1e7_small_budgets"]
+    bar = (
+        f"- 1e6 transitions in <= 240 s and <= 2 GB: {r['learn_seconds']:.1f} s, {r['peak_rss_mb']:,.0f} MB: "
+        f"{'holds' if ok else 'fails'}.\n"
+        f"- 1e7 transitions at default budgets: not run yet. With every learner cut to 10 gradient steps "
+        f"(`--memory-only`, every data-sized pass and table kept), `learn()` on 1e7 transitions peaked at "
+        f"{m['peak_rss_mb']:,.0f} MB."
+    )
+    return {
+        "cpu": g._table(["transitions", "trajectories", "`learn()` CPU time", "peak RSS", "score"], rows),
+        "wall": g._table(
+            ["transitions", "trajectories", "`learn()` wall time", "CPU time", "peak RSS", "score"], [idle_row]
+        ),
+        "bar": bar,
+        "files": g._files("scale/scale.json", "scale/scale_1e6_idle.json"),
+        "versions": _env_versions(idle["environment"]),
+    }
+
+
+def sepsis_reward(g: ModuleType) -> Blocks:
+    """Exact ICU-Sepsis survival of the policy that is optimal for the learned reward."""
+    d = g._load("sepsis_reward/sepsis_reward.json")
+    s, ref = d["settings"], d["references"]
+    learned = {r["control"]: r for r in d["runs"] if r["source"] == "learned"}
+    clin = ref["clinicians"]["survival"]
+    random = {c: ref[c]["random"]["survival"] for c in learned}
+    facts = "\n".join(
+        f"- {c} ({'all 25 actions' if c == 'joint' else 'the paper 5'}): the `R_w`-optimal policy survives "
+        f"{r['optimal_survival']:.3f}, against the clinicians' {clin:.3f} and random's {random[c]:.3f}"
+        f"; `R_w` per step: clinicians {r['R_per_step_clinicians']:.3f}, random {r['R_per_step_random']:.3f}."
+        for c, r in sorted(learned.items())
+    )
+    settings = (
+        f"Cohort of {s['n_trajectories']:,} patients, seed {', '.join(map(str, s['seeds']))}, discount {s['gamma']}"
+        + (", leaky features dropped" if s["drop_leaky"] else "")
+        + "."
+    )
+    return {
+        "settings": settings,
+        "facts": facts,
+        "table": g._md_table("sepsis_reward/table.md"),
+        "files": g._files("sepsis_reward/sepsis_reward.json"),
+        "versions": g._versions(d.get("versions")),
+    }
+
+
+def transfer_fixed_horizon(g: ModuleType) -> Blocks:
+    """Agents trained on CartPole without early ends, scored by the original task's true return."""
+    summary = g._load("transfer_fixed_horizon/summary.json")["summary"]
+    by = {s["condition"]: s for s in summary}
+    sign, true = by["sign"], by["true"]
+    bar = (
+        f"- The sign-only control scores <= 0.2: {sign['score']:.3f} ± {sign['score_se']:.3f} over {sign['seeds']} "
+        f"seeds: {'holds' if sign['score'] <= 0.2 else 'fails'}, so a score here is the reward's, not the sign's.\n"
+        f"- The true reward reaches the expert: {true['score']:.3f} over {true['seeds']} seeds."
+    )
+    if "learned" in by:
+        ln = by["learned"]
+        bar += (
+            f"\n- The learned reward (`{ln['reward_mode']}`, {ln['n_demos']} demonstrations): {ln['score']:.3f} over "
+            f"{ln['seeds']} seed(s); per step it pays a random policy {ln['reward_random']:.2f} and the "
+            f"demonstrations {ln['reward_demo']:.2f}."
+        )
+    return {
+        "bar": bar,
+        "table": g._md_table("transfer_fixed_horizon/table.md"),
+        "figure": g._figure("transfer_fixed_horizon/transfer.png", "fixed-horizon CartPole transfer"),
+        "files": g._files("transfer_fixed_horizon/summary.json", "transfer_fixed_horizon/runs.csv"),
+        "versions": g._versions(None),
+    }
+
+
+def pages(g: ModuleType) -> dict[str, Callable[[], Blocks]]:
+    """The page functions of this module, bound to ``gen_results`` (``g``)."""
+    fns = (bcq_support, dsfn_iterates, reward_ranking, transfer_fixed_horizon, sepsis_reward, dsfn_intervals, scale)
+    return {fn.__name__: partial(fn, g) for fn in fns}
