@@ -232,12 +232,14 @@ def transfer_fixed_horizon(g: ModuleType) -> Blocks:
         f"seeds: {'holds' if sign['score'] <= 0.2 else 'fails'}, so a score here is the reward's, not the sign's.\n"
         f"- The true reward reaches the expert: {true['score']:.3f} over {true['seeds']} seeds."
     )
-    if "learned" in by:
-        ln = by["learned"]
+    # The rows of the learned reward differ by mode: `state_action+signed` was the paper's loop with the
+    # benchmark's sign rule; `state_action` is `learned_reward` as the contrast default gives it (sign applied).
+    which = {"state_action+signed": "the paper's loop", "state_action": "the contrast default"}
+    for ln in (s for s in summary if s["condition"] == "learned"):
         bar += (
-            f"\n- The learned reward (`{ln['reward_mode']}`, {ln['n_demos']} demonstrations): {ln['score']:.3f} over "
-            f"{ln['seeds']} seed(s); per step it pays a random policy {ln['reward_random']:.2f} and the "
-            f"demonstrations {ln['reward_demo']:.2f}."
+            f"\n- The learned reward of {which.get(ln['reward_mode'], ln['reward_mode'])} (`{ln['reward_mode']}`, "
+            f"{ln['n_demos']} demonstrations): {ln['score']:.3f} over {ln['seeds']} seed(s); per step it pays a random "
+            f"policy {ln['reward_random']:.2f} and the demonstrations {ln['reward_demo']:.2f}."
         )
     return {
         "bar": bar,

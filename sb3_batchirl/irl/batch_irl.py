@@ -32,6 +32,7 @@ from sb3_batchirl.common.policies import action_probabilities
 from sb3_batchirl.common.save_util import ModelFileError
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.data.validation import check_splittable
+from sb3_batchirl.dsfn.intervals import LowSupportWarning
 from sb3_batchirl.dsfn.result import DSFNResult
 from sb3_batchirl.features import StateActionFeatures
 from sb3_batchirl.features.handmade import check_handmade_env
@@ -486,7 +487,13 @@ class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
         assert estimator is not None and val is not None and self.mu_expert is not None  # set by _run
         with ckpt.guard(i, _ESTIMATOR_NAMES.get(self.estimator, self.estimator), self._writer):
             name, budget = f"iteration {i}: mu^pi ({self.estimator})", getattr(estimator, "max_steps", None)
-            with progress.stage(name, budget, optimizer=getattr(estimator, "optimizer", None)):
+            with (
+                progress.stage(name, budget, optimizer=getattr(estimator, "optimizer", None)),
+                warnings.catch_warnings(),
+            ):
+                # The iterates leave expert-only data by construction; their support goes into the history row and
+                # the iteration line instead of a warning per iteration.
+                warnings.simplefilter("ignore", LowSupportWarning)
                 result = estimator.evaluate(policy, warm_start=True)
             mu = np.asarray(result.mu, dtype=np.float64)
             td_error = result.val_td_error  # NaN once the DSFN loss has diverged; None for LSTD-mu
@@ -521,9 +528,11 @@ class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
         self.logger.record("time/iteration_seconds", row.seconds)
         if self.verbose >= 1:
             margin = "" if row.margin is None else f" margin {row.margin:.4f} ({row.qp_status})"
+            support = row.extra.get("support")
+            on_data = "" if support is None else f", DSFN support {support:.2f}"
             print(
                 f"IRL iteration {row.iteration} [{row.policy}]: ||mu_E - mu|| {row.distance:.4f}, "
-                f"val accuracy {row.val_accuracy:.3f}{margin}, {row.seconds:.1f}s"
+                f"val accuracy {row.val_accuracy:.3f}{margin}{on_data}, {row.seconds:.1f}s"
             )
 
     def _should_stop(self) -> bool:
