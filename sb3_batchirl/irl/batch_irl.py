@@ -32,7 +32,6 @@ from sb3_batchirl.common.policies import action_probabilities
 from sb3_batchirl.common.save_util import ModelFileError
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.data.validation import check_splittable
-from sb3_batchirl.dsfn.intervals import LowSupportWarning
 from sb3_batchirl.dsfn.result import DSFNResult
 from sb3_batchirl.features import StateActionFeatures
 from sb3_batchirl.features.handmade import check_handmade_env
@@ -487,13 +486,7 @@ class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
         assert estimator is not None and val is not None and self.mu_expert is not None  # set by _run
         with ckpt.guard(i, _ESTIMATOR_NAMES.get(self.estimator, self.estimator), self._writer):
             name, budget = f"iteration {i}: mu^pi ({self.estimator})", getattr(estimator, "max_steps", None)
-            with (
-                progress.stage(name, budget, optimizer=getattr(estimator, "optimizer", None)),
-                warnings.catch_warnings(),
-            ):
-                # The iterates leave expert-only data by construction; their support goes into the history row and
-                # the iteration line instead of a warning per iteration.
-                warnings.simplefilter("ignore", LowSupportWarning)
+            with progress.stage(name, budget, optimizer=getattr(estimator, "optimizer", None)):
                 result = estimator.evaluate(policy, warm_start=True)
             mu = np.asarray(result.mu, dtype=np.float64)
             td_error = result.val_td_error  # NaN once the DSFN loss has diverged; None for LSTD-mu

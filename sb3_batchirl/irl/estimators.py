@@ -116,6 +116,10 @@ def make_estimator(
             # None (a config's "null") means "the default", here BatchIRL's, not DSFN's; with a model the rows
             # it adds value the untaken actions, and the one-deviation prior would pull against them
             kwargs = {**kwargs, **{k: v for k, v in EXPERT_DATA_DSFN.items() if kwargs.get(k) is None}}
+        if kwargs.get("min_support") is None:
+            # BatchIRL's iterates leave expert-only data by construction: their support goes into the history
+            # row and the iteration line rather than a warning per evaluation
+            kwargs = {**kwargs, "min_support": 0.0}
         draw = 0 if seed is None else seed  # the same draw when a run is resumed
         train = train.subsample_transitions(DSFN_MAX_TRAIN_TRANSITIONS, seed=draw)
         val = val.subsample_transitions(DSFN_MAX_VALIDATION_TRANSITIONS, seed=draw)
