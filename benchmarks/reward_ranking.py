@@ -92,7 +92,7 @@ def default_reward_of(model: BatchIRL) -> LearnedReward:
     train, val = model.run_state.train, model.run_state.val
     assert model.tril is not None and model.feature_map is not None and train is not None and val is not None
     settings = ctr.ContrastSettings()
-    w, _ = ctr.fit_discriminator(
+    w, _, basis = ctr.fit_discriminator(
         ctr.DEFAULT_CONTRAST,
         train,
         val,
@@ -100,11 +100,12 @@ def default_reward_of(model: BatchIRL) -> LearnedReward:
         model.feature_map,
         settings,
         model.seed,
+        model.gamma,
     )
-    raw = LearnedReward(model.feature_map, w, model.observation_space)
-    transform = fit_reward_transform(raw, train)
+    raw = LearnedReward(basis, w, model.observation_space)
+    t = fit_reward_transform(raw, train)
     return LearnedReward(
-        model.feature_map, w, model.observation_space, shift=transform["shift"], scale=transform["scale"]
+        basis, w, model.observation_space, shift=t["shift"], scale=t["scale"], clip=(t["low"], t["high"])
     )
 
 

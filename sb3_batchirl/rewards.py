@@ -27,7 +27,7 @@ __all__ = ["LearnedReward", "LearnedRewardVecEnvWrapper", "LearnedRewardWrapper"
 
 
 class LearnedReward:
-    """``R(s, a) = (w . phi(s, a) - shift) / scale`` with a fixed feature map (the IRL output).
+    """``R(s, a) = (clip(w . phi(s, a), low, high) - shift) / scale`` with a fixed feature map (the IRL output).
 
     :param feature_map: ``phi(s, a)``
     :param weights: (d,) reward weights ``w``
@@ -35,6 +35,7 @@ class LearnedReward:
     :param device: where ``phi`` is computed
     :param shift: subtracted from ``w . phi`` (0: the raw reward)
     :param scale: then divides it (> 0, so the ranking of any two policies is that of the raw reward)
+    :param clip: ``(low, high)`` bounds of ``w . phi``, applied first (None: unbounded)
     """
 
     def __init__(
@@ -45,13 +46,17 @@ class LearnedReward:
         device: th.device | str = "cpu",
         shift: float = 0.0,
         scale: float = 1.0,
+        clip: tuple[float, float] | None = None,
     ) -> None:
         w = np.asarray(weights, dtype=np.float64)
         if w.shape != (feature_map.dim,) or not np.all(np.isfinite(w)):
             raise ValueError(f"weights must be {feature_map.dim} finite numbers, got shape {w.shape}")
         if not (np.isfinite(shift) and np.isfinite(scale) and scale > 0):
             raise ValueError(f"shift must be finite and scale finite and > 0, got {shift}, {scale}")
+        if clip is not None and not (len(clip) == 2 and np.all(np.isfinite(clip)) and clip[0] <= clip[1]):
+            raise ValueError(f"clip must be finite (low, high) with low <= high, got {clip!r}")
         self.shift, self.scale = float(shift), float(scale)
+        self.clip = None if clip is None else (float(clip[0]), float(clip[1]))
         self.feature_map = feature_map
         self.weights = w
         self.observation_space = observation_space
@@ -91,7 +96,7 @@ class LearnedReward:
             raise ValueError(f"actions must be in [0, {self.feature_map.n_actions})")
         with th.no_grad():
             values = (self.feature_map(obs, acts) @ self._w).cpu().numpy().astype(np.float64)
-        rewards = ((values - self.shift) / self.scale).astype(np.float32)
+        rewards = self._transform(values)
         return rewards[0] if single else rewards
 
     def all_actions(self, observations: np.ndarray) -> np.ndarray:
@@ -99,7 +104,12 @@ class LearnedReward:
         obs = obs_array_to_tensor(np.asarray(observations), self.observation_space, self.device)
         with th.no_grad():
             raw = (self.feature_map.all_actions(obs) @ self._w).cpu().numpy().astype(np.float64)
-        return ((raw - self.shift) / self.scale).astype(np.float32)
+        return self._transform(raw)
+
+    def _transform(self, values: np.ndarray) -> np.ndarray:
+        if self.clip is not None:
+            values = np.clip(values, *self.clip)
+        return ((values - self.shift) / self.scale).astype(np.float32)
 
 
 class LearnedRewardWrapper(gym.Wrapper):

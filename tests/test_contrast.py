@@ -187,6 +187,7 @@ def test_disagreement_grows_off_the_data() -> None:
         ({"contrast_kwargs": {"discriminator_l2": -1.0}}, r"discriminator_l2'\] must be a finite number >= 0"),
         ({"contrast_kwargs": {"disagreement_floor": -1}}, r"disagreement_floor'\] must be a number >= 0"),
         ({"contrast_kwargs": {"horizen": 3}}, r"contrast_kwargs has unknown names \['horizen'\]"),
+        ({"contrast_kwargs": {"discriminator_features": "cubic"}}, r"discriminator_features'\] must be one of"),
         ({"weight_method": "discriminator", "contrast": None}, "'discriminator' needs contrast policies"),
         ({"weight_method": "projection"}, "'projection' does not use contrast policies"),
     ],
@@ -195,6 +196,70 @@ def test_bad_contrast_settings_raise_naming_them(kwargs: dict[str, Any], match: 
     demos = load_demonstrations("CartPole-v1", n_trajectories=2, seed=0)
     with pytest.raises(ValueError, match=match):
         BatchIRL("MlpPolicy", demos, device="cpu", **kwargs)
+
+
+def test_the_quadratic_basis_needs_box_observations() -> None:
+    settings = ctr.ContrastSettings(discriminator_features="quadratic")
+    with pytest.raises(ValueError, match=r"'quadratic' needs Box observations.*use 'phi'"):
+        settings.discriminator_basis(spaces.Discrete(5))
+    auto = ctr.ContrastSettings()
+    assert auto.discriminator_basis(spaces.Discrete(5)) == "phi"
+    assert auto.discriminator_basis(spaces.Box(-1, 1, (4,))) == "quadratic"
+    assert auto.discriminator_basis(spaces.Box(0, 255, (3, 32, 32))) == "phi"  # too wide for the quadratic
+
+
+def test_the_quadratic_discriminator_peaks_where_the_expert_is() -> None:
+    """Expert states near 0, contrast spread around them on both sides: the quadratic reward falls off in both
+    directions, which no reward linear in the state can (it must rise on one side)."""
+    rng = np.random.default_rng(0)
+    n = 400
+    expert_obs = rng.normal(0.0, 0.1, size=(n, 1)).astype(np.float32)
+    space = spaces.Box(-10.0, 10.0, (1,), dtype=np.float32)
+    demos = DemonstrationBuffer(
+        space,
+        spaces.Discrete(2),
+        observations=expert_obs,
+        actions=rng.integers(2, size=n),
+        next_observations=expert_obs,
+        terminations=np.zeros(n, dtype=bool),
+        truncations=np.ones(n, dtype=bool),  # one-step trajectories: only the states matter here
+    )
+    contrast_obs = rng.normal(0.0, 1.0, size=(n, 1)).astype(np.float32)
+    roll = ctr.ContrastRollouts(
+        "random",
+        contrast_obs,
+        rng.integers(2, size=n),
+        rng.integers(2, size=n),
+        np.ones(n, dtype=np.int64),
+        np.zeros(n, dtype=np.int64),
+        0.0,
+    )
+    fm = ctr.quadratic_feature_map(demos.flat()["observations"], 2)
+    w, accuracy = ctr.discriminator_weights([roll], demos, fm, l2=1e-3)
+    probe = np.array([[-1.0], [0.0], [1.0]], dtype=np.float32)
+    feats = fm(th.as_tensor(probe), th.zeros(3, dtype=th.long)).double().numpy()
+    left, centre, right = feats @ w
+    assert centre > left and centre > right and accuracy > 0.7
+
+
+def test_goal_states_weigh_as_absorbing_states() -> None:
+    """Two trajectories, one of 2 steps ending at a goal, one of 3 cut by the time limit: only the first has an
+    absorbing state, of weight T gamma^T / (1 - gamma^T) against its steps' 1 each."""
+    obs = np.array([[0.0], [1.0], [5.0], [6.0], [7.0]], dtype=np.float32)
+    nxt = np.array([[1.0], [2.0], [6.0], [7.0], [8.0]], dtype=np.float32)
+    demos = DemonstrationBuffer(
+        spaces.Box(-10.0, 10.0, (1,), dtype=np.float32),
+        spaces.Discrete(2),
+        observations=obs,
+        actions=np.zeros(5, dtype=np.int64),
+        next_observations=nxt,
+        terminations=np.array([False, True, False, False, False]),
+        truncations=np.array([False, False, False, False, True]),
+    )
+    goals, weights = ctr.absorbing_states(demos, gamma=0.9)
+    np.testing.assert_array_equal(goals, [[2.0]])
+    np.testing.assert_allclose(weights, [2 * 0.81 / (1 - 0.81)])
+    assert len(ctr.absorbing_states(demos, gamma=1.0)[0]) == 0  # undiscounted: no finite share
 
 
 def test_a_user_policy_is_a_contrast_policy() -> None:
@@ -230,11 +295,34 @@ def test_learned_reward_is_standardised_with_the_datas_sign(mountaincar: BatchIR
     flat = mountaincar.run_state.train.flat()
     reward = mountaincar.learned_reward(flat["observations"], flat["actions"]).astype(np.float64)
     raw = mountaincar.learned_reward_raw(flat["observations"], flat["actions"]).astype(np.float64)
-    # MountainCar's demonstrations end at the goal: a cost, <= 0 on every demonstration step, of unit std there.
+    # MountainCar's demonstrations end at the goal: a cost, <= 0 on every demonstration step and goal state (the
+    # best of them at 0), scaled by the std of the steps and goals together.
+    goals = flat["next_observations"][mountaincar.run_state.train.traj_ends - 1]
+    goal_raw = mountaincar.learned_reward_raw.all_actions(goals).reshape(-1).astype(np.float64)
+    everything = np.concatenate([raw, goal_raw])
     assert mountaincar.reward_transform["sign"] == "cost"
-    assert reward.max() == pytest.approx(0.0, abs=1e-5) and reward.std() == pytest.approx(1.0, rel=1e-4)
-    np.testing.assert_allclose(reward, (raw - raw.max()) / raw.std(), rtol=1e-4, atol=1e-4)
+    best = max(reward.max(), mountaincar.learned_reward.all_actions(goals).max())
+    assert best == pytest.approx(0.0, abs=1e-5) and reward.max() <= 1e-6
+    np.testing.assert_allclose(reward, (raw - everything.max()) / everything.std(), rtol=1e-4, atol=1e-4)
     assert {r.name for r in mountaincar.contrast_rollouts} == set(ctr.DEFAULT_CONTRAST)
+
+
+def test_the_reward_keeps_to_the_datas_range_off_the_data(mountaincar: BatchIRL) -> None:
+    transform = mountaincar.reward_transform
+    assert transform is not None and mountaincar.reward_features is not mountaincar.feature_map  # quadratic basis
+    far = np.array([[-1.2, 0.07], [0.6, -0.07], [-0.5, 0.0]], dtype=np.float32) * np.array([[1.0, 1.0]])
+    far = np.concatenate([far, far * 3.0]).astype(np.float32)  # outside the observation space too
+    acts = np.zeros(len(far), dtype=np.int64)
+    lowest = (transform["low"] - transform["shift"]) / transform["scale"]
+    reward = mountaincar.learned_reward(far, acts)
+    assert reward.max() <= 1e-6 and reward.min() >= lowest - 1e-5  # a cost: never above 0, never below the worst
+    raw = mountaincar.learned_reward_raw(far, acts)
+    np.testing.assert_allclose(
+        reward,
+        (np.clip(raw, transform["low"], transform["high"]) - transform["shift"]) / transform["scale"],
+        rtol=1e-5,
+        atol=1e-5,
+    )
 
 
 def test_the_shipped_policy_is_never_below_pi0_by_validation(mountaincar: BatchIRL) -> None:
@@ -265,9 +353,22 @@ def test_model_files_keep_the_reward_and_old_files_load(mountaincar: BatchIRL, t
     acts = np.zeros(64, dtype=np.int64)
     np.testing.assert_array_equal(loaded.learned_reward(obs, acts), mountaincar.learned_reward(obs, acts))
     assert loaded.contrast == ctr.DEFAULT_CONTRAST and loaded.best_iteration == mountaincar.best_iteration
+    assert loaded.reward_features is not None and mountaincar.reward_features is not None
+    assert loaded.reward_features.config() == mountaincar.reward_features.config()
     with zipfile.ZipFile(path) as archive:
         members = {name: archive.read(name) for name in archive.namelist()}
     header = json.loads(members["header.json"])
+    # A header naming a reward basis whose tensors are gone (its hash entry too): refused, naming them.
+    (basis_member,) = [name for name in members if "reward_features" in name]
+    lost_header = json.loads(members["header.json"])
+    lost_header["tensor_sha256"] = {k: v for k, v in lost_header["tensor_sha256"].items() if k != "reward_features"}
+    lost = tmp_path / "lost.zip"
+    with zipfile.ZipFile(lost, "w") as archive:
+        for name, data in {**members, "header.json": json.dumps(lost_header).encode()}.items():
+            if name != basis_member:
+                archive.writestr(name, data)
+    with pytest.raises(ValueError, match="no reward_features tensors"):
+        BatchIRL.load(lost, device="cpu")
     for version, expect in ((BATCHIRL_FILE_VERSION + 1, "newer"), (None, "old")):
         old = dict(header)
         if version is None:  # a file from before contrast: v1, no transform, the paper's loop

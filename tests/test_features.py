@@ -16,6 +16,7 @@ from sb3_batchirl.features import (
     StateActionFeatures,
     feature_map_from_config,
     handmade_feature_map,
+    quadratic_feature_map,
     random_fourier_basis,
     register_handmade_basis,
 )
@@ -56,6 +57,18 @@ def test_every_builtin_kind_round_trips_bit_exactly() -> None:
         _assert_same_map(_round_trip(fm), fm, OBS)
     cartpole_obs = th.as_tensor(np.random.default_rng(1).normal(size=(8, 4)), dtype=th.float32)
     _assert_same_map(_round_trip(fourier_by_id), fourier_by_id, cartpole_obs)
+
+
+def test_the_quadratic_basis_is_exact_named_and_round_trips() -> None:
+    obs = np.array([[1.0, 2.0], [3.0, 6.0]])  # mean (2, 4), std (1, 2): z = (-1, -1) and (1, 1)
+    fm = quadratic_feature_map(obs, n_actions=2)
+    state = fm.state_features
+    got = state(th.as_tensor(obs, dtype=th.float32))
+    expected = th.tensor([[-1.0, -1.0, 1.0, 1.0, 1.0], [1.0, 1.0, 1.0, 1.0, 1.0]])  # z0, z1, z0^2, z0 z1, z1^2
+    assert th.allclose(got, expected) and state.norm_bound == pytest.approx(5**0.5, rel=1e-6)
+    assert state.feature_names() == ["s0", "s1", "s0*s0", "s0*s1", "s1*s1"]
+    assert fm.dim == 5 + 2 and fm.config()["state_features"]["kind"] == "quadratic"
+    _assert_same_map(_round_trip(fm), fm, OBS)
 
 
 def test_a_registered_basis_is_used_and_recorded(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -82,14 +82,17 @@ def feature_names(feature_map: Any, n_weights: int) -> list[str]:
     if isinstance(feature_map, ProductStateActionFeatures) and n_weights == n_actions * state_dim:
         return [f"{kind}_{j}|action={a}" for a in range(n_actions) for j in range(state_dim)]
     if isinstance(feature_map, StateActionFeatures) and n_weights == n_actions + state_dim:
-        return [f"{kind}_{j}" for j in range(state_dim)] + [f"action={a}" for a in range(n_actions)]
+        names_of = getattr(feature_map.state_features, "feature_names", None)
+        named = names_of() if callable(names_of) else None  # e.g. "s0*s2" (the quadratic basis)
+        state = [f"{kind}_{n}" for n in named] if named else [f"{kind}_{j}" for j in range(state_dim)]
+        return state + [f"action={a}" for a in range(n_actions)]
     return [f"phi_{i}" for i in range(n_weights)]
 
 
 def write_weights(model: Any, path: Path) -> None:
     """``reward_weights.csv``: the chosen iterate's ``w``, one named feature per row."""
     weights = np.asarray(model.weights, dtype=np.float64)
-    names = feature_names(getattr(model, "feature_map", None), len(weights))
+    names = feature_names(getattr(model, "reward_features", None), len(weights))
     with path.open("w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(("feature", "weight"))

@@ -25,21 +25,25 @@ from sb3_batchirl.features.handmade import (
     random_fourier_basis,
     register_handmade_basis,
 )
+from sb3_batchirl.features.quadratic import MAX_QUADRATIC_OBS_DIM, QuadraticStateFeatures, quadratic_feature_map
 
 __all__ = [
     "HANDMADE_BASES",
     "LAYOUTS",
+    "MAX_QUADRATIC_OBS_DIM",
     "RFF_GAMMAS",
     "STATE_FEATURES",
     "GaussianKernelStateFeatures",
     "HandmadeBasis",
     "ProductStateActionFeatures",
+    "QuadraticStateFeatures",
     "RandomFourierStateFeatures",
     "SavedStateFeatures",
     "StateActionFeatures",
     "feature_map_from_config",
     "gaussian_grid_basis",
     "handmade_feature_map",
+    "quadratic_feature_map",
     "random_fourier_basis",
     "register_handmade_basis",
     "register_state_features",

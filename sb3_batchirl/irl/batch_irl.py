@@ -51,7 +51,9 @@ from sb3_batchirl.tril.tril import TRIL
 
 SelfBatchIRL = TypeVar("SelfBatchIRL", bound="BatchIRL")
 WEIGHT_METHODS = ("max_margin", "projection", "discriminator")
-BATCHIRL_FILE_VERSION = 2  # 2: contrast settings, reward_transform, pi_0 as a candidate (best_iteration may be 0)
+# 2: contrast settings, reward_transform, pi_0 as a candidate (best_iteration may be 0); 3: the discriminator's own
+# reward basis (reward_features) and the transform's clip bounds
+BATCHIRL_FILE_VERSION = 3
 _ESTIMATOR_NAMES = {"dsfn": "DSFN", "lstd_mu": "LSTD-mu"}  # component names in NaN/inf errors
 
 
@@ -235,32 +237,40 @@ class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
 
     @property
     def learned_reward(self) -> LearnedReward:
-        """The reward to train on: ``(w . phi(s, a) - shift) / scale``, a batched numpy callable ``(obs, actions)``.
+        """The reward to train on: ``(clip(w . phi(s, a), low, high) - shift) / scale``, a batched numpy callable
+        ``(obs, actions)``, with ``phi`` the reward's basis (:attr:`reward_features`).
 
-        ``scale`` is the std of ``w . phi`` on the demonstrations; ``shift`` follows the sign rule of
-        :mod:`sb3_batchirl.irl.reward_transform`: when most demonstrations end by termination the reward is
-        <= 0 on every demonstration step (a cost), otherwise >= 0 (the expert keeps going). Both are in
-        :attr:`reward_transform`; neither changes which policy the reward prefers. :attr:`learned_reward_raw`
-        is the untransformed ``w . phi``. A model file from before the transform (sb3_batchirl < 0.2) gives the
-        raw reward, with a warning.
+        All four numbers come from ``w . phi`` on the training demonstrations (:attr:`reward_transform`, see
+        :mod:`sb3_batchirl.irl.reward_transform`). ``low`` and ``high`` are its least and largest values there:
+        off the data the reward is pessimistic, never above what the data show (and never below). ``scale`` is its
+        std. ``shift`` follows the sign rule: when most demonstrations end by termination the reward is <= 0 on
+        every demonstration step (a cost), otherwise >= 0 (the expert keeps going). On the demonstrations'
+        range none of this changes which of two policies the reward prefers. :attr:`learned_reward_raw` is the
+        untransformed ``w . phi``. A model file from before the transform (sb3_batchirl < 0.2) gives the raw
+        reward, with a warning; one from before the clip (file version 2) is not clipped.
         """
         if self.reward_transform is None:
             warnings.warn("this BatchIRL model has no reward transform (an older file): the raw w . phi", stacklevel=2)
             return self.learned_reward_raw
         shift, scale = self.reward_transform["shift"], self.reward_transform["scale"]
+        bounds = self.reward_transform.get("low"), self.reward_transform.get("high")
+        clip = None if bounds[0] is None else (float(bounds[0]), float(bounds[1]))  # type: ignore[arg-type]
         return LearnedReward(
-            self._checked_feature_map(), self.weights, self.observation_space, self.device, shift, scale
+            self._checked_feature_map(), self.weights, self.observation_space, self.device, shift, scale, clip
         )
 
     @property
     def learned_reward_raw(self) -> LearnedReward:
-        """``R_w(s, a) = w . phi(s, a)`` exactly as the weight step found it (no standardisation, no sign rule)."""
+        """``R_w(s, a) = w . phi(s, a)`` exactly as the weight step found it (no clipping, standardisation or sign
+        rule), with ``phi`` the reward's basis (:attr:`reward_features`)."""
         return LearnedReward(self._checked_feature_map(), self.weights, self.observation_space, device=self.device)
 
     def _checked_feature_map(self) -> StateActionFeatures:
-        if self.feature_map is None:
+        """The reward's basis (:attr:`reward_features`), once there is one."""
+        basis = self.reward_features
+        if basis is None:
             raise RuntimeError("BatchIRL has no feature map yet: call learn() first")
-        return self.feature_map
+        return basis
 
     def predict(
         self,
@@ -412,7 +422,9 @@ class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
             solution = self._weights()  # Step 2: the max-margin QP over every earlier policy
         solver = self.run_state.solver
         assert self.feature_map is not None and solver is not None  # set by _run before the first iteration
-        reward = LearnedReward(self.feature_map, solution.w, self.observation_space, device=self.device)
+        basis = self.reward_features
+        assert basis is not None
+        reward = LearnedReward(basis, solution.w, self.observation_space, device=self.device)
         solver.reward_fn = reward  # Step 3: solve the MDP for R = w . phi, warm-started from pi_{i-1}
         with ckpt.guard(i, "OfflineDDQN", self._writer):
             first = solver.num_timesteps
@@ -426,7 +438,7 @@ class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
             **{
                 **row.to_dict(),
                 "weights": solution.w.tolist(),
-                "margin": solution.margin,
+                "margin": None if np.isnan(solution.margin) else solution.margin,
                 "qp_status": solution.status,
                 "solver_steps": self.solver_steps,
             }
@@ -443,7 +455,7 @@ class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
             return None, None
         assert self.tril is not None
         with ckpt.guard(0, "contrast", self._writer):
-            gaps, w, self.contrast_rollouts = ctr.weight_step_inputs(
+            gaps, w, self.contrast_rollouts, basis = ctr.weight_step_inputs(
                 self.contrast,
                 self.contrast_kwargs,
                 self.weight_method,
@@ -454,6 +466,7 @@ class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
                 self.gamma,
                 self.seed,
             )
+        self.run_state.reward_features = None if basis is fm else basis
         return gaps, w
 
     def _weights(self) -> MarginSolution:
@@ -464,10 +477,10 @@ class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
         elif self.weight_method == "discriminator":
             assert self._discriminator_w is not None
             w = self._discriminator_w  # expert against contrast: the same w every iteration
-            message = "discriminator; margin over the iterates"
-            solution = MarginSolution(
-                w=w, margin=float(np.min((self.mu_expert - mus) @ w)), status="optimal", message=message
-            )
+            own_basis = self.run_state.reward_features is not None  # no mu in its basis: no margin to report
+            margin = float("nan") if own_basis else float(np.min((self.mu_expert - mus) @ w))
+            message = "discriminator" + ("" if own_basis else "; margin over the iterates")
+            solution = MarginSolution(w=w, margin=margin, status="optimal", message=message)
         else:
             mu_bar = None
             for mu in mus:  # Abbeel & Ng's projection: replay the projections over the policies so far
@@ -477,7 +490,8 @@ class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
             solution = MarginSolution(
                 w=w / norm if norm > 1e-12 else w, margin=norm, status=status, message="projection"
             )
-        if not (np.all(np.isfinite(solution.w)) and np.isfinite(solution.margin)):
+        no_margin = self.weight_method == "discriminator" and self.run_state.reward_features is not None
+        if not (np.all(np.isfinite(solution.w)) and (no_margin or np.isfinite(solution.margin))):
             raise FloatingPointError(f"the {self.weight_method} weights or margin are NaN/inf ({solution.margin})")
         return solution
 
@@ -593,12 +607,14 @@ class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
 
     def _extra_header(self) -> dict[str, Any]:
         tril_header = None if self.tril is None else self.tril.archive_parts()[0]
+        own = self.run_state.reward_features
         return {
             "history": [row.to_dict() for row in self.history],
             "best_iteration": self.best_iteration,
             "mu_expert": None if self.mu_expert is None else self.mu_expert.tolist(),
             "tril": tril_header,
             "feature_map": None if self.feature_map is None else self.feature_map.config(),
+            "reward_features": None if own is None else own.config(),
             "env_id": None if self.buffer is None else self.buffer.env_id,
             "batchirl_version": BATCHIRL_FILE_VERSION,
             "reward_transform": self.reward_transform,
@@ -610,6 +626,9 @@ class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
             tensors["tril"] = self.tril.archive_parts()[1]
         if self.feature_map is not None:
             tensors["feature_map"] = {k: v.detach().cpu() for k, v in self.feature_map.state_dict().items()}
+        if self.run_state.reward_features is not None:
+            state = self.run_state.reward_features.state_dict()
+            tensors["reward_features"] = {k: v.detach().cpu() for k, v in state.items()}
         return tensors
 
     def _restore_state(self, header: dict[str, Any], tensors: dict[str, Any], path: Any) -> None:

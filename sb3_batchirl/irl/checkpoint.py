@@ -249,16 +249,18 @@ def _is_number(value: Any) -> bool:
 
 
 def _valid_row(row: Any, i: int, dim: int) -> bool:
-    """Whether ``row`` is a well-formed ``history[i]`` with ``dim`` features."""
+    """Whether ``row`` is a well-formed ``history[i]`` with ``mu`` of ``dim`` features (``weights`` may be in a basis
+    of their own, the discriminator's: their width is checked against it by the model file)."""
     fields = {f.name: f for f in dataclasses.fields(IRLIteration)}
     missing = dataclasses.MISSING
     required = {n for n, f in fields.items() if f.default is missing and f.default_factory is missing}
     if not (isinstance(row, dict) and required <= set(row) <= set(fields)):
         return False
-    vectors = [row["mu"]] if i == 0 else [row["mu"], row.get("weights")]
     if i == 0 and row.get("weights") is not None:
         return False
-    if not all(isinstance(v, list) and len(v) == dim > 0 and all(map(_is_number, v)) for v in vectors):
+    widths = [dim] if i == 0 else [dim, len(row["weights"]) if isinstance(row.get("weights"), list) else 0]
+    vectors = [row["mu"]] if i == 0 else [row["mu"], row.get("weights")]
+    if not all(isinstance(v, list) and len(v) == n > 0 and all(map(_is_number, v)) for v, n in zip(vectors, widths)):
         return False
     numbers = [row[k] for k in ("distance", "val_accuracy")] + [row.get("seconds", 0.0)]
     margin_ok = row.get("margin") is None or _is_number(row.get("margin"))

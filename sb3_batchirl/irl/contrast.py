@@ -8,8 +8,9 @@ demonstrations (:mod:`sb3_batchirl.dynamics`), stopping where the ensemble disag
 demonstrations (pessimism, as MOPO and CLARE). Their roll-outs feed either
 
 * :func:`contrast_gaps`: rows ``mu_E - mu_c`` for the max-margin QP, beside the iterates' constraints, or
-* :func:`discriminator_weights`: a logistic regression on ``phi(s, a)``, expert against contrast, whose weights are
-  a reward still linear in ``phi``.
+* :func:`discriminator_weights`: a logistic regression, expert against contrast, on a basis of its own (by default
+  quadratic in the standardised state, :mod:`sb3_batchirl.features.quadratic`) or on ``phi(s, a)``; either way
+  the reward is linear in the features it was fitted on.
 """
 
 from __future__ import annotations
@@ -26,12 +27,14 @@ from sb3_batchirl.common.policies import action_probabilities
 from sb3_batchirl.common.preprocessing import obs_array_to_tensor
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.dynamics.ensemble import DynamicsModel, fit_dynamics
-from sb3_batchirl.features import StateActionFeatures
+from sb3_batchirl.features import MAX_QUADRATIC_OBS_DIM, StateActionFeatures, quadratic_feature_map
 
 __all__ = [
     "DEFAULT_CONTRAST",
+    "DISCRIMINATOR_FEATURES",
     "ContrastRollouts",
     "ContrastSettings",
+    "absorbing_states",
     "check_contrast",
     "check_contrast_choice",
     "contrast_gaps",
@@ -43,6 +46,9 @@ __all__ = [
 
 #: Uniform random and ``pi_0`` with half and a quarter of its actions random (the prototype's contrast).
 DEFAULT_CONTRAST: tuple[str, ...] = ("random", "pi0:0.5", "pi0:0.25")
+#: The discriminator's bases: ``"auto"`` is ``"quadratic"`` for ``Box`` observations of at most
+#: :data:`~sb3_batchirl.features.MAX_QUADRATIC_OBS_DIM` entries and ``"phi"`` otherwise.
+DISCRIMINATOR_FEATURES: tuple[str, ...] = ("auto", "quadratic", "phi")
 
 
 @dataclass(frozen=True)
@@ -61,6 +67,11 @@ class ContrastSettings:
         policy fails (the random policy outranked the expert with 30% random actions on CartPole); with the floor
         at 1 the ranking held on both
     :param discriminator_l2: L2 penalty of the logistic discriminator (``weight_method="discriminator"``)
+    :param discriminator_features: the discriminator's basis, one of :data:`DISCRIMINATOR_FEATURES`: ``"phi"``
+        (the IRL feature map) or ``"quadratic"`` (the standardised state and its pairwise products, plus the
+        action's one-hot). Measured on fixed-horizon CartPole (100 demonstrations, seed 0): fresh PPO scored
+        -0.02 on the reward linear in TRIL's ``phi``, which rose along the cart's position, a direction the
+        contrast never varies, and 1.00 on the quadratic one
     """
 
     horizon: int = 10
@@ -70,6 +81,7 @@ class ContrastSettings:
     disagreement_quantile: float = 0.99
     disagreement_floor: float = 1.0
     discriminator_l2: float = 1e-3
+    discriminator_features: str = "auto"
 
     @classmethod
     def from_kwargs(cls, kwargs: dict[str, Any] | None) -> ContrastSettings:
@@ -95,7 +107,28 @@ class ContrastSettings:
             raise ValueError(f"contrast_kwargs['disagreement_quantile'] must be in (0, 1], got {q!r}")
         if isinstance(l2, bool) or not isinstance(l2, int | float) or not 0.0 <= l2 < float("inf"):
             raise ValueError(f"contrast_kwargs['discriminator_l2'] must be a finite number >= 0, got {l2!r}")
+        if settings.discriminator_features not in DISCRIMINATOR_FEATURES:
+            raise ValueError(
+                f"contrast_kwargs['discriminator_features'] must be one of {list(DISCRIMINATOR_FEATURES)}, got "
+                f"{settings.discriminator_features!r}"
+            )
         return settings
+
+    def discriminator_basis(self, observation_space: spaces.Space) -> str:
+        """``"quadratic"`` or ``"phi"``: :attr:`discriminator_features` with ``"auto"`` resolved for the space.
+
+        :raises ValueError: ``"quadratic"`` asked for observations that are not a ``Box``
+        """
+        box = isinstance(observation_space, spaces.Box)
+        if self.discriminator_features == "quadratic" and not box:
+            raise ValueError(
+                "contrast_kwargs['discriminator_features']='quadratic' needs Box observations, got "
+                f"{observation_space}; use 'phi' (or 'auto')"
+            )
+        if self.discriminator_features != "auto":
+            return self.discriminator_features
+        small = box and int(np.prod(observation_space.shape or (1,))) <= MAX_QUADRATIC_OBS_DIM
+        return "quadratic" if small else "phi"
 
 
 def _parse_entry(entry: Any) -> tuple[str, float | None]:
@@ -297,28 +330,94 @@ def contrast_gaps(
     return np.array(gaps)
 
 
+def absorbing_states(train: DemonstrationBuffer, gamma: float) -> tuple[np.ndarray, np.ndarray]:
+    """The goal states the demonstrations end in, as absorbing states, and their weight in the expert's occupancy.
+
+    A trajectory of ``T`` steps that ends by termination would, in a fixed-horizon view, stay in its last state for
+    ever: discounted, that state holds ``gamma^T / (1 - gamma)`` of occupancy against ``(1 - gamma^T) / (1 - gamma)``
+    for the ``T`` steps before it (as Kostrikov et al.'s DAC learns a reward for the absorbing state). With each step
+    weighing 1, the absorbing state then weighs ``T gamma^T / (1 - gamma^T)``. Without it a discriminator sees the
+    goal once per trajectory and has no reason to pay for reaching it.
+
+    :return: ``(observations, weights)`` of the terminal next states, (k, *obs_shape) and (k,); empty when no
+        trajectory ends by termination or ``gamma`` is 1
+    """
+    flat, lengths = train.flat(), train.trajectory_lengths().astype(np.float64)
+    last = train.traj_ends - 1
+    ended = flat["terminations"][last].astype(bool)
+    if gamma >= 1.0 or not ended.any():
+        return flat["next_observations"][:0], np.zeros(0)
+    t = lengths[ended]
+    return flat["next_observations"][last[ended]], t * gamma**t / (1.0 - gamma**t)
+
+
+def _discriminator_rows(
+    rollouts: Sequence[ContrastRollouts],
+    train: DemonstrationBuffer,
+    feature_map: StateActionFeatures,
+    gamma: float | None,
+    states_only: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(expert features, their weights, contrast features)`` of :func:`discriminator_weights`."""
+    flat, space, n_actions = train.flat(), train.observation_space, feature_map.n_actions
+
+    def every_action(obs: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # Each state with each action at an equal share: the action columns cannot then tell the classes apart.
+        if len(obs) == 0:
+            return np.zeros((0, feature_map.dim)), np.zeros(0)
+        feats = [_features(feature_map, space, obs, np.full(len(obs), a)) for a in range(n_actions)]
+        return np.concatenate(feats), np.tile(weights / n_actions, n_actions)
+
+    goals, goal_w = absorbing_states(train, gamma) if gamma is not None else (flat["next_observations"][:0], [])
+    goals_x, goals_w = every_action(goals, np.asarray(goal_w, dtype=np.float64))
+    if states_only:  # where actions lead: the expert's next states against the roll-outs' later states
+        expert, expert_w = every_action(flat["next_observations"], np.ones(train.n_transitions))
+        later = [r.observations[r.steps >= 1] for r in rollouts]
+        if not any(len(obs) for obs in later):
+            raise ValueError(
+                "every contrast roll-out stopped at its first step (the dynamics model is unsure everywhere): raise "
+                "contrast_kwargs['disagreement_floor'] or use discriminator_features='phi'"
+            )
+        contrast = every_action(np.concatenate(later), np.ones(sum(map(len, later))))[0]
+    else:
+        expert = _features(feature_map, space, flat["observations"], flat["actions"])
+        expert_w = np.ones(len(expert))
+        contrast = np.concatenate([_features(feature_map, space, r.observations, r.paired_actions) for r in rollouts])
+    return np.concatenate([expert, goals_x]), np.concatenate([expert_w, goals_w]), contrast
+
+
 def discriminator_weights(
     rollouts: Sequence[ContrastRollouts],
     train: DemonstrationBuffer,
     feature_map: StateActionFeatures,
     l2: float,
     newton_steps: int = 50,
+    gamma: float | None = None,
+    states_only: bool = False,
 ) -> tuple[np.ndarray, float]:
-    """Logistic regression on ``phi(s, a)``, the expert's pairs (label 1) against the contrast states paired with
-    uniform random actions (label 0), each class of total weight 1/2; returns unit-norm ``w`` (the bias, a
-    constant reward offset, is dropped) and the weighted training accuracy.
+    """Logistic regression, the expert (label 1) against the contrast (label 0), each class of total weight 1/2;
+    returns unit-norm ``w`` (the bias, a constant reward offset, is dropped) and the weighted training accuracy.
 
-    Solved by Newton's method (IRLS) on the L2-penalised log-loss: a strictly convex problem, exact and
-    deterministic.
+    On ``phi(s, a)`` the expert's pairs meet the contrast states paired with uniform random actions. With
+    ``states_only`` (a state basis such as the quadratic one) the classes are the states actions lead to: the
+    expert's next states against the roll-outs' states after their first step, each paired with every action (so
+    the reward is a function of the state alone). With ``gamma``, the goal states the demonstrations end in join
+    the expert's side as absorbing states, weighted by their discounted occupancy (:func:`absorbing_states`).
+    The columns are standardised (weighted, both classes together) before the L2 penalty applies. Solved by
+    Newton's method (IRLS) on the L2-penalised log-loss: a strictly convex problem, exact and deterministic.
     """
-    flat = train.flat()
-    space = train.observation_space
-    expert = _features(feature_map, space, flat["observations"], flat["actions"])
-    contrast = np.concatenate([_features(feature_map, space, r.observations, r.paired_actions) for r in rollouts])
-    x = np.concatenate([expert, contrast])
-    x = np.concatenate([x, np.ones((len(x), 1))], axis=1)  # bias column
+    expert, expert_w, contrast = _discriminator_rows(rollouts, train, feature_map, gamma, states_only)
     y = np.concatenate([np.ones(len(expert)), np.zeros(len(contrast))])
-    sample_w = np.concatenate([np.full(len(expert), 0.5 / len(expert)), np.full(len(contrast), 0.5 / len(contrast))])
+    sample_w = np.concatenate([0.5 * expert_w / expert_w.sum(), np.full(len(contrast), 0.5 / len(contrast))])
+    # Standardised columns, so the L2 penalty weighs every feature alike whatever the basis's scale (the feature
+    # maps' constant scale keeps ||phi|| <= 1, which with an unbounded basis shrinks every column); constant
+    # columns get no weight.
+    x = np.concatenate([expert, contrast])
+    centre = sample_w @ x
+    spread = np.sqrt(sample_w @ (x - centre) ** 2)
+    varies = spread > 1e-12 * max(float(spread.max()), 1e-300)
+    x = np.where(varies, (x - centre) / np.where(varies, spread, 1.0), 0.0)
+    x = np.concatenate([x, np.ones((len(x), 1))], axis=1)  # bias column
     penalty = np.full(x.shape[1], float(l2))
     penalty[-1] = 1e-10  # the bias is not penalised (a tiny ridge keeps the Hessian invertible)
     theta = np.zeros(x.shape[1])
@@ -333,7 +432,7 @@ def discriminator_weights(
     if not np.all(np.isfinite(theta)):
         raise FloatingPointError("the contrast discriminator's weights are NaN/inf")
     accuracy = float(sample_w @ ((x @ theta > 0) == (y > 0.5)))
-    w = theta[:-1]
+    w = np.where(varies, theta[:-1] / np.where(varies, spread, 1.0), 0.0)  # back to the basis's own units
     norm = float(np.linalg.norm(w))
     return (w / norm if norm > 0 else w), accuracy
 
@@ -346,14 +445,19 @@ def fit_discriminator(
     feature_map: StateActionFeatures,
     settings: ContrastSettings,
     seed: int | None,
-) -> tuple[np.ndarray, list[ContrastRollouts]]:
-    """``weight_method="discriminator"`` from scratch: the roll-outs, then the discriminator's unit ``w``.
+    gamma: float | None = None,
+) -> tuple[np.ndarray, list[ContrastRollouts], StateActionFeatures]:
+    """``weight_method="discriminator"`` from scratch: the roll-outs, then the discriminator's unit ``w`` and the
+    basis it is linear in (``feature_map`` itself, or a quadratic one fitted to the training states).
 
     It depends on the data split, ``pi_0``, ``phi``, the settings and the seed only (not on any IRL iterate).
     """
     rollouts = rollout_contrast(contrast, train, val, pi0, settings, seed)
-    w, _ = discriminator_weights(rollouts, train, feature_map, settings.discriminator_l2)
-    return w, rollouts
+    basis, quadratic = feature_map, settings.discriminator_basis(train.observation_space) == "quadratic"
+    if quadratic:
+        basis = quadratic_feature_map(train.flat()["observations"], train.n_actions)
+    w, _ = discriminator_weights(rollouts, train, basis, settings.discriminator_l2, gamma=gamma, states_only=quadratic)
+    return w, rollouts, basis
 
 
 def check_contrast_choice(weight_method: str, contrast: Any, contrast_kwargs: Any) -> tuple[Any, ...] | None:
@@ -380,15 +484,16 @@ def weight_step_inputs(
     feature_map: StateActionFeatures,
     gamma: float,
     seed: int | None,
-) -> tuple[np.ndarray | None, np.ndarray | None, list[ContrastRollouts]]:
-    """What BatchIRL's weight step needs from the contrast: ``(QP rows or None, discriminator w or None, roll-outs)``.
+) -> tuple[np.ndarray | None, np.ndarray | None, list[ContrastRollouts], StateActionFeatures | None]:
+    """What BatchIRL's weight step needs from the contrast: ``(QP rows or None, discriminator w or None, roll-outs,
+    the discriminator's basis or None)``.
 
     Private generators only (the global RNGs are untouched), so a resumed run rebuilds exactly this.
     """
     check_contrast(contrast)  # a saved file's "user:NAME" placeholder cannot be learned from
     settings = ContrastSettings.from_kwargs(contrast_kwargs)
     if weight_method == "discriminator":
-        w, rollouts = fit_discriminator(contrast, train, val, pi0, feature_map, settings, seed)
-        return None, w, rollouts
+        w, rollouts, basis = fit_discriminator(contrast, train, val, pi0, feature_map, settings, seed, gamma)
+        return None, w, rollouts, basis
     rollouts = rollout_contrast(contrast, train, val, pi0, settings, seed)
-    return contrast_gaps(rollouts, train, feature_map, gamma, settings.horizon), None, rollouts
+    return contrast_gaps(rollouts, train, feature_map, gamma, settings.horizon), None, rollouts, None

@@ -1,7 +1,8 @@
 """What a :class:`~sb3_batchirl.irl.batch_irl.BatchIRL` model file adds to the offline base class's, read back.
 
 The file keeps the lasting part of the model's :class:`~sb3_batchirl.irl.run_state.BatchIRLRunState`: the history,
-the chosen iterate, ``mu_E``, every iterate's policy, the TRIL model and the feature map. From format version 2 the
+the chosen iterate, ``mu_E``, every iterate's policy, the TRIL model, the feature map and, from version 3, the
+discriminator's own reward basis. From format version 2 the
 feature map is rebuilt from its own description (``header["feature_map"]``, written by
 :meth:`~sb3_batchirl.features.StateActionFeatures.config`); a version-1 file, which has none, is described from
 its tensors instead (a TRIL encoder, a Gaussian grid or random Fourier features: the only kinds it could hold).
@@ -14,8 +15,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch as th
 
-from sb3_batchirl.features import RFF_GAMMAS, STATE_FEATURES, feature_map_from_config
+from sb3_batchirl.features import RFF_GAMMAS, STATE_FEATURES, StateActionFeatures, feature_map_from_config
 from sb3_batchirl.irl.checkpoint import _is_int, parse_history
+from sb3_batchirl.irl.records import IRLIteration
 from sb3_batchirl.irl.reward_transform import parse_reward_transform
 from sb3_batchirl.tril.tril import TRIL
 
@@ -61,6 +63,26 @@ def restore_model_file(model: BatchIRL, header: dict[str, Any], tensors: dict[st
             f"{n_actions} actions and mu of {dim}"
         )
     run.feature_map = feature_map
+    run.reward_features = _reward_features(header, tensors, n_actions, run.history)
+
+
+def _reward_features(
+    header: dict[str, Any], tensors: dict[str, Any], n_actions: int, history: list[IRLIteration]
+) -> StateActionFeatures | None:
+    """The discriminator's own reward basis (file version 3), checked against the saved weights; None if none."""
+    config = header.get("reward_features")
+    widths = {len(row.weights) for row in history if row.weights is not None}
+    if config is None:
+        dim = len(history[0].mu) if history else 0
+        if widths - {dim}:
+            raise ValueError(f"the saved weights have {sorted(widths)} features, the feature map {dim}")
+        return None
+    if "reward_features" not in tensors:
+        raise ValueError("the header names a reward basis but the file holds no reward_features tensors")
+    basis = feature_map_from_config(config, tensors["reward_features"])
+    if basis.n_actions != n_actions or widths - {basis.dim}:
+        raise ValueError(f"the reward basis has {basis.dim} features, the saved weights {sorted(widths)}")
+    return basis
 
 
 def _version_1_config(

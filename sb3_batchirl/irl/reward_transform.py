@@ -5,6 +5,9 @@ an offset. Neither changes which of two policies the reward prefers, but both ch
 episodes can end: a reward of one sign already says "keep going" (positive) or "finish" (negative). The sign is
 information the data hold, so it is taken from them:
 
+* **clip** (pessimism): bound the reward by its least and largest values on the demonstrations, so that no state
+  off the data pays more than the best the data show (nor less than the worst): an agent cannot find reward where
+  the demonstrations give no evidence of it;
 * **standardise**: divide by the reward's std on the demonstrations (a scale agents' defaults suit);
 * **sign rule**: when most demonstrations end by termination (the expert reached its goal), shift so that the
   reward is <= 0 on every demonstration step (a cost: ending sooner pays); when most are cut by a time limit (the
@@ -30,33 +33,45 @@ def demonstrations_end_by_termination(demos: DemonstrationBuffer) -> bool:
 
 
 def fit_reward_transform(raw: LearnedReward, demos: DemonstrationBuffer) -> dict[str, Any]:
-    """``{"shift", "scale", "sign"}`` for ``raw`` (the untransformed ``w . phi``) from the demonstrations.
+    """``{"shift", "scale", "sign", "low", "high"}`` for ``raw`` (the untransformed ``w . phi``) from the
+    demonstrations' steps and the goal states they end in.
 
     :param raw: the reward with ``shift=0, scale=1``
     :param demos: the demonstrations (BatchIRL's training split)
-    :return: JSON-able transform: ``sign`` is ``"cost"`` (<= 0 on the data) or ``"gain"`` (>= 0 on the data)
+    :return: JSON-able transform: ``sign`` is ``"cost"`` (<= 0 on the data) or ``"gain"`` (>= 0 on the data),
+        ``low`` and ``high`` the clip bounds of the raw reward
     """
     flat = demos.flat()
     values = raw(flat["observations"], flat["actions"]).astype(np.float64)
+    goals = flat["next_observations"][demos.traj_ends - 1][flat["terminations"][demos.traj_ends - 1].astype(bool)]
+    if len(goals):  # the goal states the demonstrations end in count as demonstration states (absorbing ones)
+        values = np.concatenate([values, raw.all_actions(goals).reshape(-1).astype(np.float64)])
     scale = max(float(values.std()), 1e-8)
     cost = demonstrations_end_by_termination(demos)
     shift = float(values.max() if cost else values.min())
-    return {"shift": shift, "scale": scale, "sign": "cost" if cost else "gain"}
+    low, high = float(values.min()), float(values.max())
+    return {"shift": shift, "scale": scale, "sign": "cost" if cost else "gain", "low": low, "high": high}
 
 
 def parse_reward_transform(value: Any) -> dict[str, Any] | None:
-    """A saved transform, checked (a file is input); None stays None (a file from before the transform).
+    """A saved transform, checked (a file is input); None stays None (a file from before the transform). A file
+    from before the clip (version 2) has no ``low``/``high``: its reward is not clipped.
 
     :raises ValueError: naming what is wrong
     """
     if value is None:
         return None
-    ok = isinstance(value, dict) and set(value) == {"shift", "scale", "sign"}
+    keys = {"shift", "scale", "sign"}
+    ok = isinstance(value, dict) and set(value) in (keys, keys | {"low", "high"})
+    names = [k for k in ("shift", "scale", "low", "high") if ok and k in value]
     numbers = ok and all(
-        isinstance(value[k], int | float) and not isinstance(value[k], bool) for k in ("shift", "scale")
+        isinstance(value[k], int | float) and not isinstance(value[k], bool) and np.isfinite(value[k]) for k in names
     )
-    if not (numbers and np.isfinite(value["shift"]) and np.isfinite(value["scale"]) and value["scale"] > 0):
-        raise ValueError(f"reward_transform must hold a finite shift, a scale > 0 and a sign, got {value!r}")
+    if not (numbers and value["scale"] > 0 and value.get("low", 0.0) <= value.get("high", 0.0)):
+        raise ValueError(
+            f"reward_transform must hold a finite shift, a scale > 0, a sign and optional finite low <= high, "
+            f"got {value!r}"
+        )
     if value["sign"] not in ("cost", "gain"):
         raise ValueError(f"reward_transform's sign must be 'cost' or 'gain', got {value['sign']!r}")
     return dict(value)

@@ -29,7 +29,7 @@ __all__ = ["BatchIRLRunState", "RunStateProperties"]
 class BatchIRLRunState:
     """The state of a BatchIRL run: its results so far, and the components of the ``learn`` call making them.
 
-    The first six fields are what ``learn`` leaves and model files keep. The others belong to the latest
+    The first seven fields are what ``learn`` leaves and model files keep. The others belong to the latest
     ``learn`` call (set as it goes, None on a model loaded from a file); checkpoints store what the rest of the
     run reads from them (the estimator's and solver's training state), never the data, which the resuming model
     brings and the fingerprint checks.
@@ -38,7 +38,9 @@ class BatchIRLRunState:
     tril: TRIL | None = None
     """The TRIL warm start: ``pi_0`` and the learned ``phi(s)``."""
     feature_map: StateActionFeatures | None = None
-    """``phi(s, a)`` of the reward ``w . phi`` (it records its own kind: ``feature_map.config()``)."""
+    """``phi(s, a)`` of DSFN, the QP and the iterates (it records its own kind: ``feature_map.config()``)."""
+    reward_features: StateActionFeatures | None = None
+    """The basis the reward is linear in when the discriminator has its own (None: ``feature_map``)."""
     mu_expert: np.ndarray | None = None
     """(d,) ``mu_E``: the expert's feature expectations on the training split."""
     history: list[IRLIteration] = field(default_factory=list)
@@ -69,6 +71,7 @@ class BatchIRLRunState:
         """Drop what a previous run chose or built from the data, before a run (re)starts from a checkpoint."""
         self.best_iteration = None
         self.feature_map = None
+        self.reward_features = None
         self.mu_expert = None
 
 
@@ -127,5 +130,11 @@ class RunStateProperties:
 
     @property
     def feature_map(self) -> StateActionFeatures | None:
-        """``phi(s, a)`` of the learned reward; None before ``learn``."""
+        """``phi(s, a)`` of DSFN, the QP and the iterates; None before ``learn``."""
         return self.run_state.feature_map
+
+    @property
+    def reward_features(self) -> StateActionFeatures | None:
+        """The basis the learned reward is linear in: the discriminator's own basis when it has one (see
+        ``contrast_kwargs["discriminator_features"]``), else :attr:`feature_map`; None before ``learn``."""
+        return self.run_state.reward_features or self.run_state.feature_map
