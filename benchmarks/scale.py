@@ -2,16 +2,16 @@
 
 The 100 bundled expert trajectories (50k transitions) are repeated, whole trajectories at a time, until there
 are N transitions (the last copy cut by a time limit where N is not a multiple), so every size holds the same
-states in the same proportions and the score should not move with N. Each size runs in a fresh process, so its
-peak RSS (``ru_maxrss``) is its own: it reports ``learn()`` wall time and CPU time (the two agree on an idle
-machine; on a shared one the CPU time is what an idle core would take), the whole run's time (data, learn,
-scoring), peak RSS, the load average, and the learned policy's greedy return on the simulator (20 episodes),
-normalised as ``(R - R_random) / (R_expert - R_random)``. The 100-trajectory reference (50k transitions, the
-data untiled) runs first unless ``--no-reference``.
+states in the same proportions and the score should not move with N. Each size runs in a fresh process (one torch
+thread, one BLAS thread), so its peak RSS (``ru_maxrss``) is its own: it reports ``learn()`` wall time and CPU
+time (the two agree on an idle machine; on a shared one the CPU time is what an idle core would take), the whole
+run's time (data, learn, scoring), peak RSS, the load average, and the learned policy's greedy return on the
+simulator (20 episodes), normalised as ``(R - R_random) / (R_expert - R_random)``. The 100-trajectory reference
+(50k transitions, the data untiled) runs first unless ``--no-reference``.
 
     python -m benchmarks.scale --sizes 200000 500000 1000000
     python -m benchmarks.scale --sizes 10000000 --no-reference --out-name scale_1e7.json
-    python -m benchmarks.scale --sizes 10000000 --no-reference --memory-only --out-name memory_1e7.json
+    python -m benchmarks.scale --sizes 10000000 --no-reference --memory-only --out-dir /tmp --out-name memory_1e7.json
 """
 
 from __future__ import annotations
@@ -132,11 +132,22 @@ def run_size(
         "score": (float(ret) - random) / (expert - random),  # type: ignore[arg-type]
         "seed": seed,
         "memory_only": memory_only,
+        "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
     }
 
 
+#: The spawned run's native thread pools, read once when numpy loads (a variable already set is kept). One thread,
+#: as ``th.set_num_threads(1)`` does for torch: OpenBLAS otherwise starts a thread per core, and where another job
+#: holds the second core its threads wait for each other (a (2e5, 257) Gram matrix took 2.8 s with two threads
+#: beside a busy core, 0.46 s with one).
+ONE_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
 def run_isolated(n_transitions: int | None, seed: int, verbose: int, memory_only: bool = False) -> dict[str, Any]:
-    """:func:`run_size` in a fresh spawned process, so the peak RSS is that run's alone."""
+    """:func:`run_size` in a fresh spawned process, so the peak RSS is that run's alone; its numpy BLAS runs on one
+    thread (:data:`ONE_THREAD`)."""
+    for name, value in ONE_THREAD.items():
+        os.environ.setdefault(name, value)  # the spawned process inherits the environment before it loads numpy
     with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
         return pool.submit(run_size, n_transitions, seed, 20, verbose, memory_only).result()
 

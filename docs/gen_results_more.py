@@ -158,40 +158,45 @@ def dsfn_intervals(g: ModuleType) -> Blocks:
 
 
 def scale(g: ModuleType) -> Blocks:
-    """BatchIRL's time, memory and score on CartPole data tiled to 1e6 transitions."""
-    d, idle = g._load("scale/scale.json"), g._load("scale/scale_1e6_idle.json")
+    """BatchIRL's time, memory and score on CartPole data tiled to 2e5-1e7 transitions, against the issue's bars."""
+    d, big = g._load("scale/scale.json"), g._load("scale/scale_1e7.json")
+    rows = [*d["rows"], *big["rows"]]
 
     def cells(r: dict[str, Any]) -> list[Any]:
-        cpu = r.get("learn_cpu_seconds")
-        return [f"{r['transitions']:,}", r["trajectories"], "not recorded" if cpu is None else f"{cpu:.0f} s"]
+        return [
+            f"{r['transitions']:,}",
+            r["trajectories"],
+            f"{r['learn_seconds']:.1f} s",
+            f"{r['learn_cpu_seconds']:.1f} s",
+            f"{r['end_to_end_seconds']:.1f} s",
+            r["iterations"],
+            f"{r['peak_rss_mb']:,.0f} MB",
+            f"{r['score']:.3f}",
+            f"{max(r['load_average']):.1f}",
+        ]
 
-    rows = [[*cells(r), f"{r['peak_rss_mb']:,.0f} MB", f"{r['score']:.3f}"] for r in d["rows"]]
-    r = idle["rows"][0]
-    idle_row = [
-        f"{r['transitions']:,}",
-        r["trajectories"],
-        f"{r['learn_seconds']:.1f} s",
-        f"{r['learn_cpu_seconds']:.1f} s",
-        f"{r['peak_rss_mb']:,.0f} MB",
-        f"{r['score']:.3f}",
-    ]
-    ok = r["learn_seconds"] <= 240 and r["peak_rss_mb"] <= 2000
-    m = d["memory_1e7_small_budgets"]
+    def row(n: int) -> dict[str, Any]:
+        return next(r for r in rows if r["transitions"] == n)
+
+    small, large, reference = row(1_000_000), row(10_000_000), row(50_000)
+    same = all(r["score"] == reference["score"] for r in rows)
+    ok_small = small["learn_seconds"] <= 240 and small["peak_rss_mb"] <= 2000 and small["score"] >= 1.0
+    ok_large = large["end_to_end_seconds"] <= 45 * 60 and large["peak_rss_mb"] <= 12_000 and large["score"] >= 1.0
     bar = (
-        f"- 1e6 transitions in <= 240 s and <= 2 GB: {r['learn_seconds']:.1f} s, {r['peak_rss_mb']:,.0f} MB: "
-        f"{'holds' if ok else 'fails'}.\n"
-        f"- 1e7 transitions at default budgets: not run yet. With every learner cut to 10 gradient steps "
-        f"(`--memory-only`, every data-sized pass and table kept), `learn()` on 1e7 transitions peaked at "
-        f"{m['peak_rss_mb']:,.0f} MB."
+        f"- 1e6 transitions: `learn()` in <= 240 s, peak RSS <= 2 GB, score 1.000: {small['learn_seconds']:.1f} s, "
+        f"{small['peak_rss_mb']:,.0f} MB, {small['score']:.3f}: {'holds' if ok_small else 'fails'}.\n"
+        f"- 1e7 transitions: end to end (data, `learn()`, scoring) in <= 45 min, peak RSS <= 12 GB, score 1.000: "
+        f"{large['end_to_end_seconds'] / 60:.1f} min, {large['peak_rss_mb']:,.0f} MB, {large['score']:.3f}: "
+        f"{'holds' if ok_large else 'fails'}.\n"
+        f"- the score against the {reference['trajectories']} trajectories untiled ({reference['score']:.3f}): "
+        f"{'the same at every size' if same else 'it moves with the size'}."
     )
+    header = ["transitions", "trajectories", "`learn()` wall", "`learn()` CPU", "end to end", "iterations"]
     return {
-        "cpu": g._table(["transitions", "trajectories", "`learn()` CPU time", "peak RSS", "score"], rows),
-        "wall": g._table(
-            ["transitions", "trajectories", "`learn()` wall time", "CPU time", "peak RSS", "score"], [idle_row]
-        ),
+        "table": g._table([*header, "peak RSS", "score", "load average"], [cells(r) for r in rows]),
         "bar": bar,
-        "files": g._files("scale/scale.json", "scale/scale_1e6_idle.json"),
-        "versions": _env_versions(idle["environment"]),
+        "files": g._files("scale/scale.json", "scale/scale_1e7.json"),
+        "versions": _env_versions(d["environment"]),
     }
 
 

@@ -186,6 +186,8 @@ def test_disagreement_grows_off_the_data() -> None:
         ({"contrast_kwargs": {"disagreement_quantile": 0.0}}, r"disagreement_quantile'\] must be in \(0, 1\]"),
         ({"contrast_kwargs": {"discriminator_l2": -1.0}}, r"discriminator_l2'\] must be a finite number >= 0"),
         ({"contrast_kwargs": {"disagreement_floor": -1}}, r"disagreement_floor'\] must be a number >= 0"),
+        ({"contrast_kwargs": {"max_fit_transitions": 0}}, r"max_fit_transitions'\] must be an integer >= 1"),
+        ({"contrast_kwargs": {"max_fit_transitions": 1e5}}, r"max_fit_transitions'\] must be an integer >= 1"),
         ({"contrast_kwargs": {"horizen": 3}}, r"contrast_kwargs has unknown names \['horizen'\]"),
         ({"weight_method": "discriminator", "contrast": None}, "'discriminator' needs contrast policies"),
         ({"weight_method": "projection"}, "'projection' does not use contrast policies"),

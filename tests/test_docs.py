@@ -67,9 +67,12 @@ def test_block_in_a_list_item_keeps_its_indent(tmp_path: Path, monkeypatch: pyte
 
 
 def test_later_pages_hold_the_numbers_of_the_result_files() -> None:
-    """The scale page's 1e6 wall time and the ranking page's count of default models come from their files."""
+    """The scale page's 1e6 and 1e7 wall times and the ranking page's count of default models come from their
+    files."""
     gen = _gen_results()
-    idle = gen._load("scale/scale_1e6_idle.json")["rows"][0]
-    assert f"| {idle['learn_seconds']:.1f} s |" in gen.render("scale")
+    page = gen.render("scale")
+    for path, n in (("scale/scale.json", 1_000_000), ("scale/scale_1e7.json", 10_000_000)):
+        row = next(r for r in gen._load(path)["rows"] if r["transitions"] == n)
+        assert f"| {row['learn_seconds']:.1f} s |" in page
     default = gen._load("reward_ranking/summary.json")["default"]
     assert f"in {default['ranked']} of {default['models']} models" in gen.render("reward_ranking")

@@ -13,8 +13,10 @@ import torch as th
 import sb3_batchirl.base_class as base_class
 import sb3_batchirl.common.policies as common_policies
 import sb3_batchirl.features.base as features
+import sb3_batchirl.irl.contrast as ctr
 import sb3_batchirl.irl.estimators as estimators
 import sb3_batchirl.irl.feature_expectations as feature_expectations
+import sb3_batchirl.irl.reward_transform as reward_transform
 import sb3_batchirl.tril.tril as tril_module
 from benchmarks.scale import tiled
 from sb3_batchirl import DemonstrationBuffer, load_demonstrations
@@ -121,6 +123,61 @@ def test_dsfn_sees_at_most_its_caps(tril: TRIL, demos: DemonstrationBuffer, monk
     assert 0 < len(capped.val.obs) < val.n_transitions  # whole trajectories: at least one of the two
     again = make("dsfn", train, val, tril.feature_map(), 0.99, 0, th.device("cpu"), kwargs, tril)
     assert th.equal(again.train.obs, capped.train.obs)  # the same draw every time (a resumed run rebuilds it)
+
+
+def test_contrast_fits_see_at_most_their_cap_and_all_data_below_it(
+    tril: TRIL, demos: DemonstrationBuffer, monkeypatch: Any
+) -> None:
+    train, val = demos.split(seed=0)
+    seen: dict[str, list[int]] = {"dynamics": [], "discriminator": []}
+    fit, weights = ctr.fit_dynamics, ctr.discriminator_weights
+
+    def fit_spy(buffer: DemonstrationBuffer, *args: Any, **kwargs: Any) -> Any:
+        seen["dynamics"].append(buffer.n_transitions)
+        return fit(buffer, *args, **kwargs)
+
+    def weights_spy(rollouts: Any, buffer: DemonstrationBuffer, *args: Any) -> Any:
+        seen["discriminator"].append(buffer.n_transitions)
+        return weights(rollouts, buffer, *args)
+
+    monkeypatch.setattr(ctr, "fit_dynamics", fit_spy)
+    monkeypatch.setattr(ctr, "discriminator_weights", weights_spy)
+
+    def run(cap: int) -> np.ndarray:
+        settings = ctr.ContrastSettings(n_starts=20, horizon=3, dynamics_features=16, max_fit_transitions=cap)
+        return ctr.fit_discriminator(ctr.DEFAULT_CONTRAST, train, val, tril.policy, tril.feature_map(), settings, 0)[0]
+
+    whole, at_cap = run(10**9), run(train.n_transitions)
+    np.testing.assert_array_equal(whole, at_cap)  # up to the cap: every transition, the same weights
+    assert seen["dynamics"] == seen["discriminator"] == [train.n_transitions] * 2
+    small = train.n_transitions // 2
+    capped, again = run(small), run(small)
+    assert 0 < seen["dynamics"][-1] == seen["discriminator"][-1] <= small  # the same seeded draw for both fits
+    np.testing.assert_array_equal(capped, again)
+
+
+def test_contrast_calibrates_on_at_most_the_cap_of_held_out_rows(tril: TRIL, demos: DemonstrationBuffer) -> None:
+    train, val = demos.split(seed=0)
+    model = ctr.fit_dynamics(train, 2, 0, n_features=8)
+    calls: list[int] = []
+
+    class Spy:
+        def step(self, obs: np.ndarray, actions: np.ndarray, generator: np.random.Generator) -> Any:
+            calls.append(len(obs))
+            return model.step(obs, actions, generator)
+
+    for cap in (val.n_transitions, val.n_transitions // 2):
+        settings = ctr.ContrastSettings(n_starts=5, horizon=2, max_fit_transitions=cap)
+        ctr.rollout_contrast(["random"], train, val, tril.policy, settings, 0, model=Spy())
+    assert calls[0] == val.n_transitions  # the first step of each call is the calibration pass
+    assert 0 < calls[2] <= val.n_transitions // 2  # (calls[1] is the first call's one roll-out step)
+
+
+def test_reward_transform_in_chunks_equals_one_pass(tril: TRIL, demos: DemonstrationBuffer, monkeypatch: Any) -> None:
+    reward = LearnedReward(tril.feature_map(), np.linspace(-1, 1, tril.feature_map().dim) / 5, demos.observation_space)
+    whole = reward_transform.fit_reward_transform(reward, demos)
+    monkeypatch.setattr(reward_transform, "CHUNK_ROWS", 100)
+    assert reward_transform.fit_reward_transform(reward, demos) == whole
 
 
 def test_tiled_data_repeat_whole_trajectories_and_cut_the_last(demos: DemonstrationBuffer) -> None:

@@ -101,7 +101,7 @@ class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
         (:mod:`sb3_batchirl.irl.contrast`): ``"random"``, ``"pi0:EPS"`` (TRIL's ``pi_0`` with a share ``EPS`` of
         uniform random actions) or any policy object; None with ``weight_method="max_margin"`` is the paper's loop
     :param contrast_kwargs: :class:`~sb3_batchirl.irl.contrast.ContrastSettings` (horizon, starts, ensemble size,
-        stopping quantile, discriminator L2)
+        stopping quantile, discriminator L2, the most transitions its closed-form fits read)
     :param estimator: ``"dsfn"`` (the paper) or ``"lstd_mu"`` (the LSTD-mu baseline in the same loop)
     :param features: ``"tril"`` (the paper) or ``"handmade"`` (the paper's baseline features for the env)
     :param solver_steps: gradient steps of the offline Double DQN per iteration (warm-started across iterations)

@@ -32,6 +32,7 @@ __all__ = [
     "DEFAULT_CONTRAST",
     "ContrastRollouts",
     "ContrastSettings",
+    "capped",
     "check_contrast",
     "check_contrast_choice",
     "contrast_gaps",
@@ -61,6 +62,12 @@ class ContrastSettings:
         policy fails (the random policy outranked the expert with 30% random actions on CartPole); with the floor
         at 1 the ranking held on both
     :param discriminator_l2: L2 penalty of the logistic discriminator (``weight_method="discriminator"``)
+    :param max_fit_transitions: the dynamics ensemble and the discriminator's expert side are fitted on at most
+        this many training transitions, and the stopping threshold is calibrated on at most this many held-out
+        ones (whole trajectories drawn with the seed; all of them below it, so small data are unaffected). Both
+        fits are closed-form passes whose tables grow with the rows (the ensemble's random-feature table is 2 kB a
+        transition in float64: 14 GB, and 100 s a pass, on 7e6), while 2e5 rows already pin a 256-feature ridge
+        regression and a 67-weight logistic one down
     """
 
     horizon: int = 10
@@ -70,6 +77,7 @@ class ContrastSettings:
     disagreement_quantile: float = 0.99
     disagreement_floor: float = 1.0
     discriminator_l2: float = 1e-3
+    max_fit_transitions: int = 200_000
 
     @classmethod
     def from_kwargs(cls, kwargs: dict[str, Any] | None) -> ContrastSettings:
@@ -80,7 +88,7 @@ class ContrastSettings:
         if unknown:
             raise ValueError(f"contrast_kwargs has unknown names {unknown}; known: {known}")
         settings = cls(**kwargs)
-        for name in ("horizon", "n_starts", "n_members", "dynamics_features"):
+        for name in ("horizon", "n_starts", "n_members", "dynamics_features", "max_fit_transitions"):
             value = getattr(settings, name)
             minimum = 2 if name == "n_members" else 1
             if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
@@ -170,6 +178,12 @@ class ContrastRollouts:
     stopped: float
 
 
+def capped(buffer: DemonstrationBuffer, settings: ContrastSettings, seed: int | None) -> DemonstrationBuffer:
+    """The rows a closed-form fit reads: ``buffer`` itself up to ``settings.max_fit_transitions``, else whole
+    trajectories drawn with ``seed`` (0 when None, so a run without a seed still draws the same rows)."""
+    return buffer.subsample_transitions(settings.max_fit_transitions, seed=0 if seed is None else seed)
+
+
 def _policy_fn(entry: Any, pi0: Any, n_actions: int, rng: np.random.Generator) -> Callable[[np.ndarray], np.ndarray]:
     kind, eps = _parse_entry(entry)
 
@@ -198,17 +212,20 @@ def rollout_contrast(
     """Roll every contrast policy out in the model from the same ``n_starts`` data states of ``train``.
 
     :param contrast: checked entries (see :func:`check_contrast`)
-    :param train: the demonstrations the model is fitted on and the roll-outs start from
-    :param val: held-out demonstrations: their disagreement sets the stopping threshold
+    :param train: the demonstrations the model is fitted on (at most ``settings.max_fit_transitions`` of them, see
+        :func:`capped`) and the roll-outs start from (any of them)
+    :param val: held-out demonstrations: their disagreement (on at most ``max_fit_transitions``) sets the stopping
+        threshold
     :param pi0: the policy behind ``"pi0:EPS"`` entries (TRIL's)
     :param settings: horizon, number of starts, ensemble size, stopping quantile
     :param seed: seeds the ensemble, the starts and every random action
     :param model: a dynamics model to use instead of fitting an ensemble (an exact one in tests)
     """
     if model is None:
-        model = fit_dynamics(train, settings.n_members, seed, n_features=settings.dynamics_features)
+        fit_rows = capped(train, settings, seed)
+        model = fit_dynamics(fit_rows, settings.n_members, seed, n_features=settings.dynamics_features)
     rng = np.random.default_rng(seed)
-    held_out = val.flat()
+    held_out = capped(val, settings, seed).flat()
     _, _, calibration = model.step(held_out["observations"], held_out["actions"], rng)
     finite = calibration[np.isfinite(calibration)]
     quantile = float(np.quantile(finite, settings.disagreement_quantile)) if finite.size else 0.0
@@ -349,10 +366,11 @@ def fit_discriminator(
 ) -> tuple[np.ndarray, list[ContrastRollouts]]:
     """``weight_method="discriminator"`` from scratch: the roll-outs, then the discriminator's unit ``w``.
 
-    It depends on the data split, ``pi_0``, ``phi``, the settings and the seed only (not on any IRL iterate).
+    It depends on the data split, ``pi_0``, ``phi``, the settings and the seed only (not on any IRL iterate). The
+    expert side is the same seeded draw of at most ``settings.max_fit_transitions`` the ensemble is fitted on.
     """
     rollouts = rollout_contrast(contrast, train, val, pi0, settings, seed)
-    w, _ = discriminator_weights(rollouts, train, feature_map, settings.discriminator_l2)
+    w, _ = discriminator_weights(rollouts, capped(train, settings, seed), feature_map, settings.discriminator_l2)
     return w, rollouts
 
 

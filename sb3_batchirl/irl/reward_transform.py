@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from sb3_batchirl.common.chunks import even_slices
+from sb3_batchirl.common.policies import CHUNK_ROWS
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.rewards import LearnedReward
 
@@ -37,7 +39,11 @@ def fit_reward_transform(raw: LearnedReward, demos: DemonstrationBuffer) -> dict
     :return: JSON-able transform: ``sign`` is ``"cost"`` (<= 0 on the data) or ``"gain"`` (>= 0 on the data)
     """
     flat = demos.flat()
-    values = raw(flat["observations"], flat["actions"]).astype(np.float64)
+    obs, actions = flat["observations"], flat["actions"]
+    # A chunk at a time: one pass would hold phi(s, a) of every transition (1.8 GB in float32 on 7e6); 64-aligned
+    # chunks give the values one pass gives (common.chunks)
+    values = np.concatenate([raw(obs[r], actions[r]) for r in even_slices(len(actions), CHUNK_ROWS)])
+    values = values.astype(np.float64)
     scale = max(float(values.std()), 1e-8)
     cost = demonstrations_end_by_termination(demos)
     shift = float(values.max() if cost else values.min())
