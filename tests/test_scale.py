@@ -166,11 +166,12 @@ def test_contrast_calibrates_on_at_most_the_cap_of_held_out_rows(tril: TRIL, dem
             calls.append(len(obs))
             return model.step(obs, actions, generator)
 
-    for cap in (val.n_transitions, val.n_transitions // 2):
+    for cap in (val.n_transitions, val.n_transitions - 1):
         settings = ctr.ContrastSettings(n_starts=5, horizon=2, max_fit_transitions=cap)
         ctr.rollout_contrast(["random"], train, val, tril.policy, settings, 0, model=Spy())
     assert calls[0] == val.n_transitions  # the first step of each call is the calibration pass
-    assert 0 < calls[2] <= val.n_transitions // 2  # (calls[1] is the first call's one roll-out step)
+    # (calls[1] is the first call's one roll-out step); whole trajectories: at least one of the two
+    assert 0 < calls[2] < val.n_transitions
 
 
 def test_reward_transform_in_chunks_equals_one_pass(tril: TRIL, demos: DemonstrationBuffer, monkeypatch: Any) -> None:
