@@ -35,6 +35,7 @@ __all__ = [
     "ContrastRollouts",
     "ContrastSettings",
     "absorbing_states",
+    "capped",
     "check_contrast",
     "check_contrast_choice",
     "contrast_gaps",
@@ -72,6 +73,12 @@ class ContrastSettings:
         action's one-hot). Measured on fixed-horizon CartPole (100 demonstrations, seed 0): fresh PPO scored
         -0.02 on the reward linear in TRIL's ``phi``, which rose along the cart's position, a direction the
         contrast never varies, and 1.00 on the quadratic one
+    :param max_fit_transitions: the dynamics ensemble and the discriminator's expert side are fitted on at most
+        this many training transitions, and the stopping threshold is calibrated on at most this many held-out
+        ones (whole trajectories drawn with the seed; all of them below it, so small data are unaffected). Both
+        fits are closed-form passes whose tables grow with the rows (the ensemble's random-feature table is 2 kB a
+        transition in float64: 14 GB, and 100 s a pass, on 7e6), while 2e5 rows already pin a 256-feature ridge
+        regression and a 67-weight logistic one down
     """
 
     horizon: int = 10
@@ -82,6 +89,7 @@ class ContrastSettings:
     disagreement_floor: float = 1.0
     discriminator_l2: float = 1e-3
     discriminator_features: str = "auto"
+    max_fit_transitions: int = 200_000
 
     @classmethod
     def from_kwargs(cls, kwargs: dict[str, Any] | None) -> ContrastSettings:
@@ -92,7 +100,7 @@ class ContrastSettings:
         if unknown:
             raise ValueError(f"contrast_kwargs has unknown names {unknown}; known: {known}")
         settings = cls(**kwargs)
-        for name in ("horizon", "n_starts", "n_members", "dynamics_features"):
+        for name in ("horizon", "n_starts", "n_members", "dynamics_features", "max_fit_transitions"):
             value = getattr(settings, name)
             minimum = 2 if name == "n_members" else 1
             if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
@@ -203,6 +211,12 @@ class ContrastRollouts:
     stopped: float
 
 
+def capped(buffer: DemonstrationBuffer, settings: ContrastSettings, seed: int | None) -> DemonstrationBuffer:
+    """The rows a closed-form fit reads: ``buffer`` itself up to ``settings.max_fit_transitions``, else whole
+    trajectories drawn with ``seed`` (0 when None, so a run without a seed still draws the same rows)."""
+    return buffer.subsample_transitions(settings.max_fit_transitions, seed=0 if seed is None else seed)
+
+
 def _policy_fn(entry: Any, pi0: Any, n_actions: int, rng: np.random.Generator) -> Callable[[np.ndarray], np.ndarray]:
     kind, eps = _parse_entry(entry)
 
@@ -231,17 +245,20 @@ def rollout_contrast(
     """Roll every contrast policy out in the model from the same ``n_starts`` data states of ``train``.
 
     :param contrast: checked entries (see :func:`check_contrast`)
-    :param train: the demonstrations the model is fitted on and the roll-outs start from
-    :param val: held-out demonstrations: their disagreement sets the stopping threshold
+    :param train: the demonstrations the model is fitted on (at most ``settings.max_fit_transitions`` of them, see
+        :func:`capped`) and the roll-outs start from (any of them)
+    :param val: held-out demonstrations: their disagreement (on at most ``max_fit_transitions``) sets the stopping
+        threshold
     :param pi0: the policy behind ``"pi0:EPS"`` entries (TRIL's)
     :param settings: horizon, number of starts, ensemble size, stopping quantile
     :param seed: seeds the ensemble, the starts and every random action
     :param model: a dynamics model to use instead of fitting an ensemble (an exact one in tests)
     """
     if model is None:
-        model = fit_dynamics(train, settings.n_members, seed, n_features=settings.dynamics_features)
+        fit_rows = capped(train, settings, seed)
+        model = fit_dynamics(fit_rows, settings.n_members, seed, n_features=settings.dynamics_features)
     rng = np.random.default_rng(seed)
-    held_out = val.flat()
+    held_out = capped(val, settings, seed).flat()
     _, _, calibration = model.step(held_out["observations"], held_out["actions"], rng)
     finite = calibration[np.isfinite(calibration)]
     quantile = float(np.quantile(finite, settings.disagreement_quantile)) if finite.size else 0.0
@@ -450,13 +467,17 @@ def fit_discriminator(
     """``weight_method="discriminator"`` from scratch: the roll-outs, then the discriminator's unit ``w`` and the
     basis it is linear in (``feature_map`` itself, or a quadratic one fitted to the training states).
 
-    It depends on the data split, ``pi_0``, ``phi``, the settings and the seed only (not on any IRL iterate).
+    It depends on the data split, ``pi_0``, ``phi``, the settings and the seed only (not on any IRL iterate). The
+    expert side is the same seeded draw of at most ``settings.max_fit_transitions`` the ensemble is fitted on.
     """
     rollouts = rollout_contrast(contrast, train, val, pi0, settings, seed)
     basis, quadratic = feature_map, settings.discriminator_basis(train.observation_space) == "quadratic"
+    fit_rows = capped(train, settings, seed)
     if quadratic:
-        basis = quadratic_feature_map(train.flat()["observations"], train.n_actions)
-    w, _ = discriminator_weights(rollouts, train, basis, settings.discriminator_l2, gamma=gamma, states_only=quadratic)
+        basis = quadratic_feature_map(fit_rows.flat()["observations"], train.n_actions)
+    w, _ = discriminator_weights(
+        rollouts, fit_rows, basis, settings.discriminator_l2, gamma=gamma, states_only=quadratic
+    )
     return w, rollouts, basis
 
 

@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from sb3_batchirl.common.chunks import even_slices
+from sb3_batchirl.common.policies import CHUNK_ROWS
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.rewards import LearnedReward
 
@@ -42,7 +44,11 @@ def fit_reward_transform(raw: LearnedReward, demos: DemonstrationBuffer) -> dict
         ``low`` and ``high`` the clip bounds of the raw reward
     """
     flat = demos.flat()
-    values = raw(flat["observations"], flat["actions"]).astype(np.float64)
+    obs, actions = flat["observations"], flat["actions"]
+    # A chunk at a time: one pass would hold phi(s, a) of every transition (1.8 GB in float32 on 7e6); 64-aligned
+    # chunks give the values one pass gives (common.chunks)
+    values = np.concatenate([raw(obs[r], actions[r]) for r in even_slices(len(actions), CHUNK_ROWS)])
+    values = values.astype(np.float64)
     goals = flat["next_observations"][demos.traj_ends - 1][flat["terminations"][demos.traj_ends - 1].astype(bool)]
     if len(goals):  # the goal states the demonstrations end in count as demonstration states (absorbing ones)
         values = np.concatenate([values, raw.all_actions(goals).reshape(-1).astype(np.float64)])
