@@ -45,7 +45,9 @@ def test_learn_records_every_iteration(model: BatchIRL) -> None:
     assert [row.iteration for row in model.history] == [0, 1, 2]
     assert model.history[0].policy == "TRIL" and model.history[0].weights is None
     for row in model.history[1:]:
-        assert len(row.weights) == len(row.mu) == model.feature_map.dim
+        assert len(row.mu) == model.feature_map.dim  # DSFN's phi; the default reward has a basis of its own
+        assert model.reward_features is not None and len(row.weights) == model.reward_features.dim
+        assert row.margin is None  # the discriminator's w is not in mu's units: no margin over the iterates
         assert np.linalg.norm(row.weights) == pytest.approx(1.0, abs=1e-6)
         assert row.qp_status in ("optimal", "infeasible", "degenerate")
         assert 0.0 <= row.val_accuracy <= 1.0

@@ -81,8 +81,9 @@ def test_train_writes_the_zoo_layout(workdir: Path) -> None:
     with (run / "reward_weights.csv").open() as f:
         rows = list(csv.DictReader(f))
     np.testing.assert_allclose([float(r["weight"]) for r in rows], model.weights)
-    n_actions = 3  # MountainCar: TRIL's state features, then one entry per action
-    names = [f"tril_{j}" for j in range(len(rows) - n_actions)] + [f"action={a}" for a in range(n_actions)]
+    # MountainCar (2 entries): the discriminator's quadratic basis, then one entry per action
+    state = ["s0", "s1", "s0*s0", "s0*s1", "s1*s1"]
+    names = [f"quadratic_{n}" for n in state] + [f"action={a}" for a in range(3)]
     assert [r["feature"] for r in rows] == names
     assert not (run.parent / f"{ENV}_1{runs.INCOMPLETE}").exists(), "the finished run was renamed into place"
     env = gym.make(ENV)

@@ -190,6 +190,8 @@ def test_disagreement_grows_off_the_data() -> None:
         ({"contrast_kwargs": {"max_fit_transitions": 1e5}}, r"max_fit_transitions'\] must be an integer >= 1"),
         ({"contrast_kwargs": {"horizen": 3}}, r"contrast_kwargs has unknown names \['horizen'\]"),
         ({"contrast_kwargs": {"discriminator_features": "cubic"}}, r"discriminator_features'\] must be one of"),
+        ({"contrast_kwargs": {"background_share": 1.0}}, r"background_share'\] must be in \[0, 1\)"),
+        ({"contrast_kwargs": {"background_width": 0}}, r"background_width'\] must be a finite number > 0"),
         ({"weight_method": "discriminator", "contrast": None}, "'discriminator' needs contrast policies"),
         ({"weight_method": "projection"}, "'projection' does not use contrast policies"),
     ],
@@ -242,6 +244,16 @@ def test_the_quadratic_discriminator_peaks_where_the_expert_is() -> None:
     feats = fm(th.as_tensor(probe), th.zeros(3, dtype=th.long)).double().numpy()
     left, centre, right = feats @ w
     assert centre > left and centre > right and accuracy > 0.7
+
+
+def test_background_states_spread_around_the_expert_within_the_bounds() -> None:
+    rng = np.random.default_rng(0)
+    states = rng.normal([0.0, 5.0], [1.0, 0.1], size=(2000, 2)).astype(np.float32)
+    space = spaces.Box(np.array([-1.0, -np.inf]), np.array([np.inf, np.inf]), dtype=np.float32)
+    noise = ctr.background_states(states, space, 20_000, width=3.0, seed=0)
+    assert noise.shape == (20_000, 2) and noise.dtype == np.float32 and noise[:, 0].min() == -1.0  # clipped below
+    assert noise[:, 1].mean() == pytest.approx(5.0, abs=0.01) and noise[:, 1].std() == pytest.approx(0.3, rel=0.03)
+    np.testing.assert_array_equal(noise, ctr.background_states(states, space, 20_000, width=3.0, seed=0))
 
 
 def test_goal_states_weigh_as_absorbing_states() -> None:
@@ -298,14 +310,16 @@ def test_learned_reward_is_standardised_with_the_datas_sign(mountaincar: BatchIR
     reward = mountaincar.learned_reward(flat["observations"], flat["actions"]).astype(np.float64)
     raw = mountaincar.learned_reward_raw(flat["observations"], flat["actions"]).astype(np.float64)
     # MountainCar's demonstrations end at the goal: a cost, <= 0 on every demonstration step and goal state (the
-    # best of them at 0), scaled by the std of the steps and goals together.
+    # best of them at 0), scaled by the range of the steps and goals together (spanning [-1, 0]).
     goals = flat["next_observations"][mountaincar.run_state.train.traj_ends - 1]
     goal_raw = mountaincar.learned_reward_raw.all_actions(goals).reshape(-1).astype(np.float64)
     everything = np.concatenate([raw, goal_raw])
     assert mountaincar.reward_transform["sign"] == "cost"
     best = max(reward.max(), mountaincar.learned_reward.all_actions(goals).max())
     assert best == pytest.approx(0.0, abs=1e-5) and reward.max() <= 1e-6
-    np.testing.assert_allclose(reward, (raw - everything.max()) / everything.std(), rtol=1e-4, atol=1e-4)
+    span = everything.max() - everything.min()
+    np.testing.assert_allclose(reward, (raw - everything.max()) / span, rtol=1e-4, atol=1e-4)
+    assert reward.min() >= -1.0 - 1e-5
     assert {r.name for r in mountaincar.contrast_rollouts} == set(ctr.DEFAULT_CONTRAST)
 
 

@@ -242,8 +242,8 @@ class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
 
         All four numbers come from ``w . phi`` on the training demonstrations (:attr:`reward_transform`, see
         :mod:`sb3_batchirl.irl.reward_transform`). ``low`` and ``high`` are its least and largest values there:
-        off the data the reward is pessimistic, never above what the data show (and never below). ``scale`` is its
-        std. ``shift`` follows the sign rule: when most demonstrations end by termination the reward is <= 0 on
+        off the data the reward is pessimistic, never above what the data show (and never below). ``scale`` is
+        ``high - low``, so the reward spans one unit on the data. ``shift`` follows the sign rule: when most demonstrations end by termination the reward is <= 0 on
         every demonstration step (a cost), otherwise >= 0 (the expert keeps going). On the demonstrations'
         range none of this changes which of two policies the reward prefers. :attr:`learned_reward_raw` is the
         untransformed ``w . phi``. A model file from before the transform (sb3_batchirl < 0.2) gives the raw

@@ -73,6 +73,12 @@ class ContrastSettings:
         action's one-hot). Measured on fixed-horizon CartPole (100 demonstrations, seed 0): fresh PPO scored
         -0.02 on the reward linear in TRIL's ``phi``, which rose along the cart's position, a direction the
         contrast never varies, and 1.00 on the quadratic one
+    :param background_share: with a state basis, this share of the contrast's weight goes to background states
+        drawn around the expert's (noise-contrastive estimation): every direction then gets a curvature that
+        falls off the data, where the roll-outs alone leave some to chance. Measured on fixed-horizon CartPole:
+        without it the sign of the cart position's square was a coin toss (the roll-outs barely move the cart),
+        and a falling pole that drove the cart away met the reward's upper clip
+    :param background_width: the background states' std, in units of the expert states' std per entry
     :param max_fit_transitions: the dynamics ensemble and the discriminator's expert side are fitted on at most
         this many training transitions, and the stopping threshold is calibrated on at most this many held-out
         ones (whole trajectories drawn with the seed; all of them below it, so small data are unaffected). Both
@@ -89,6 +95,8 @@ class ContrastSettings:
     disagreement_floor: float = 1.0
     discriminator_l2: float = 1e-3
     discriminator_features: str = "auto"
+    background_share: float = 0.2
+    background_width: float = 3.0
     max_fit_transitions: int = 200_000
 
     @classmethod
@@ -115,6 +123,11 @@ class ContrastSettings:
             raise ValueError(f"contrast_kwargs['disagreement_quantile'] must be in (0, 1], got {q!r}")
         if isinstance(l2, bool) or not isinstance(l2, int | float) or not 0.0 <= l2 < float("inf"):
             raise ValueError(f"contrast_kwargs['discriminator_l2'] must be a finite number >= 0, got {l2!r}")
+        share, width = settings.background_share, settings.background_width
+        if isinstance(share, bool) or not isinstance(share, int | float) or not 0.0 <= share < 1.0:
+            raise ValueError(f"contrast_kwargs['background_share'] must be in [0, 1), got {share!r}")
+        if isinstance(width, bool) or not isinstance(width, int | float) or not 0.0 < width < float("inf"):
+            raise ValueError(f"contrast_kwargs['background_width'] must be a finite number > 0, got {width!r}")
         if settings.discriminator_features not in DISCRIMINATOR_FEATURES:
             raise ValueError(
                 f"contrast_kwargs['discriminator_features'] must be one of {list(DISCRIMINATOR_FEATURES)}, got "
@@ -368,14 +381,27 @@ def absorbing_states(train: DemonstrationBuffer, gamma: float) -> tuple[np.ndarr
     return flat["next_observations"][last[ended]], t * gamma**t / (1.0 - gamma**t)
 
 
+def background_states(states: np.ndarray, space: spaces.Box, n: int, width: float, seed: int | None) -> np.ndarray:
+    """``n`` states drawn around ``states``: Gaussian per entry, at their mean with ``width`` times their std,
+    clipped to the space's finite bounds (noise for :func:`discriminator_weights` to contrast the expert with)."""
+    flat = np.asarray(states, dtype=np.float64).reshape(len(states), -1)
+    rng = np.random.default_rng(None if seed is None else [seed, 1])  # a stream of its own: roll-outs stay as they were
+    draws = flat.mean(axis=0) + width * flat.std(axis=0) * rng.standard_normal((n, flat.shape[1]))
+    low, high = space.low.reshape(-1).astype(np.float64), space.high.reshape(-1).astype(np.float64)
+    draws = np.clip(draws, np.where(np.isfinite(low), low, -np.inf), np.where(np.isfinite(high), high, np.inf))
+    return draws.astype(space.dtype).reshape(n, *space.shape)
+
+
 def _discriminator_rows(
     rollouts: Sequence[ContrastRollouts],
     train: DemonstrationBuffer,
     feature_map: StateActionFeatures,
     gamma: float | None,
     states_only: bool,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(expert features, their weights, contrast features)`` of :func:`discriminator_weights`."""
+    background: tuple[np.ndarray, float] | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(expert features, their weights, contrast features, their weights)`` of :func:`discriminator_weights`;
+    each class's weights sum to 1/2."""
     flat, space, n_actions = train.flat(), train.observation_space, feature_map.n_actions
 
     def every_action(obs: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -400,7 +426,15 @@ def _discriminator_rows(
         expert = _features(feature_map, space, flat["observations"], flat["actions"])
         expert_w = np.ones(len(expert))
         contrast = np.concatenate([_features(feature_map, space, r.observations, r.paired_actions) for r in rollouts])
-    return np.concatenate([expert, goals_x]), np.concatenate([expert_w, goals_w]), contrast
+    contrast_w = np.full(len(contrast), 0.5 / len(contrast))
+    if background is not None and background[1] > 0:
+        noise = every_action(background[0], np.ones(len(background[0])))[0]
+        contrast_w = np.concatenate(
+            [contrast_w * (1.0 - background[1]), np.full(len(noise), 0.5 * background[1] / len(noise))]
+        )
+        contrast = np.concatenate([contrast, noise])
+    expert_w = np.concatenate([expert_w, goals_w])
+    return np.concatenate([expert, goals_x]), 0.5 * expert_w / expert_w.sum(), contrast, contrast_w
 
 
 def discriminator_weights(
@@ -411,6 +445,7 @@ def discriminator_weights(
     newton_steps: int = 50,
     gamma: float | None = None,
     states_only: bool = False,
+    background: tuple[np.ndarray, float] | None = None,
 ) -> tuple[np.ndarray, float]:
     """Logistic regression, the expert (label 1) against the contrast (label 0), each class of total weight 1/2;
     returns unit-norm ``w`` (the bias, a constant reward offset, is dropped) and the weighted training accuracy.
@@ -419,13 +454,16 @@ def discriminator_weights(
     ``states_only`` (a state basis such as the quadratic one) the classes are the states actions lead to: the
     expert's next states against the roll-outs' states after their first step, each paired with every action (so
     the reward is a function of the state alone). With ``gamma``, the goal states the demonstrations end in join
-    the expert's side as absorbing states, weighted by their discounted occupancy (:func:`absorbing_states`).
+    the expert's side as absorbing states, weighted by their discounted occupancy (:func:`absorbing_states`). With
+    ``background = (states, share)`` those states join the contrast with ``share`` of its weight.
     The columns are standardised (weighted, both classes together) before the L2 penalty applies. Solved by
     Newton's method (IRLS) on the L2-penalised log-loss: a strictly convex problem, exact and deterministic.
     """
-    expert, expert_w, contrast = _discriminator_rows(rollouts, train, feature_map, gamma, states_only)
+    expert, expert_w, contrast, contrast_w = _discriminator_rows(
+        rollouts, train, feature_map, gamma, states_only, background
+    )
     y = np.concatenate([np.ones(len(expert)), np.zeros(len(contrast))])
-    sample_w = np.concatenate([0.5 * expert_w / expert_w.sum(), np.full(len(contrast), 0.5 / len(contrast))])
+    sample_w = np.concatenate([expert_w, contrast_w])
     # Standardised columns, so the L2 penalty weighs every feature alike whatever the basis's scale (the feature
     # maps' constant scale keeps ||phi|| <= 1, which with an unbounded basis shrinks every column); constant
     # columns get no weight.
@@ -473,10 +511,16 @@ def fit_discriminator(
     rollouts = rollout_contrast(contrast, train, val, pi0, settings, seed)
     basis, quadratic = feature_map, settings.discriminator_basis(train.observation_space) == "quadratic"
     fit_rows = capped(train, settings, seed)
+    background = None
     if quadratic:
+        states = fit_rows.flat()["next_observations"]
         basis = quadratic_feature_map(fit_rows.flat()["observations"], train.n_actions)
+        n = sum(int((r.steps >= 1).sum()) for r in rollouts)
+        assert isinstance(train.observation_space, spaces.Box)  # the quadratic basis is for Box spaces only
+        noise = background_states(states, train.observation_space, max(n, 1), settings.background_width, seed)
+        background = (noise, settings.background_share)
     w, _ = discriminator_weights(
-        rollouts, fit_rows, basis, settings.discriminator_l2, gamma=gamma, states_only=quadratic
+        rollouts, fit_rows, basis, settings.discriminator_l2, gamma=gamma, states_only=quadratic, background=background
     )
     return w, rollouts, basis
 

@@ -8,7 +8,9 @@ information the data hold, so it is taken from them:
 * **clip** (pessimism): bound the reward by its least and largest values on the demonstrations, so that no state
   off the data pays more than the best the data show (nor less than the worst): an agent cannot find reward where
   the demonstrations give no evidence of it;
-* **standardise**: divide by the reward's std on the demonstrations (a scale agents' defaults suit);
+* **scale**: divide by the reward's range on the demonstrations, so that it spans exactly one unit there, [0, 1]
+  or [-1, 0] after the sign rule: the size of the classic tasks' own per-step rewards, which agents' default
+  hyperparameters are tuned to (a std-scaled reward sat some 10 units above 0 on CartPole, in Q-values of 1000);
 * **sign rule**: when most demonstrations end by termination (the expert reached its goal), shift so that the
   reward is <= 0 on every demonstration step (a cost: ending sooner pays); when most are cut by a time limit (the
   expert kept going), shift so that it is >= 0 there (surviving pays).
@@ -52,7 +54,7 @@ def fit_reward_transform(raw: LearnedReward, demos: DemonstrationBuffer) -> dict
     goals = flat["next_observations"][demos.traj_ends - 1][flat["terminations"][demos.traj_ends - 1].astype(bool)]
     if len(goals):  # the goal states the demonstrations end in count as demonstration states (absorbing ones)
         values = np.concatenate([values, raw.all_actions(goals).reshape(-1).astype(np.float64)])
-    scale = max(float(values.std()), 1e-8)
+    scale = max(float(values.max() - values.min()), 1e-8)
     cost = demonstrations_end_by_termination(demos)
     shift = float(values.max() if cost else values.min())
     low, high = float(values.min()), float(values.max())
