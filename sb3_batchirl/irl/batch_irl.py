@@ -240,14 +240,16 @@ class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
         """The reward to train on: ``(clip(w . phi(s, a), low, high) - shift) / scale``, a batched numpy callable
         ``(obs, actions)``, with ``phi`` the reward's basis (:attr:`reward_features`).
 
-        All four numbers come from ``w . phi`` on the training demonstrations (:attr:`reward_transform`, see
-        :mod:`sb3_batchirl.irl.reward_transform`). ``low`` and ``high`` are its least and largest values there:
-        off the data the reward is pessimistic, never above what the data show (and never below). ``scale`` is
-        ``high - low``, so the reward spans one unit on the data. ``shift`` follows the sign rule: when most demonstrations end by termination the reward is <= 0 on
-        every demonstration step (a cost), otherwise >= 0 (the expert keeps going). On the demonstrations'
-        range none of this changes which of two policies the reward prefers. :attr:`learned_reward_raw` is the
-        untransformed ``w . phi``. A model file from before the transform (sb3_batchirl < 0.2) gives the raw
-        reward, with a warning; one from before the clip (file version 2) is not clipped.
+        All four numbers come from ``w . phi`` on the training demonstrations and the goal states they end in
+        (:attr:`reward_transform`, see :mod:`sb3_batchirl.irl.reward_transform`). ``low`` and ``high`` are its
+        least and largest values there: off the data the reward is pessimistic, never above what the data show
+        (and never below). ``scale`` is ``high - low``, so the reward spans one unit on the data. ``shift``
+        follows the sign rule: when most demonstrations end by termination the reward is <= 0 on every
+        demonstration step (a cost, in [-1, 0]), otherwise >= 0 (the expert keeps going, [0, 1]). On the
+        demonstrations' range none of this changes which of two policies the reward prefers.
+        :attr:`learned_reward_raw` is the untransformed ``w . phi``. A model file from before the transform
+        (sb3_batchirl < 0.2) gives the raw reward, with a warning; one from before the clip (file version 2) is
+        not clipped.
         """
         if self.reward_transform is None:
             warnings.warn("this BatchIRL model has no reward transform (an older file): the raw w . phi", stacklevel=2)
