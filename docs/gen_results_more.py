@@ -227,29 +227,44 @@ def sepsis_reward(g: ModuleType) -> Blocks:
     }
 
 
-def transfer_fixed_horizon(g: ModuleType) -> Blocks:
-    """Agents trained on CartPole without early ends, scored by the original task's true return."""
-    summary = g._load("transfer_fixed_horizon/summary.json")["summary"]
-    by = {s["condition"]: s for s in summary}
-    sign, true = by["sign"], by["true"]
-    bar = (
-        f"- The sign-only control scores <= 0.2: {sign['score']:.3f} ± {sign['score_se']:.3f} over {sign['seeds']} "
-        f"seeds: {'holds' if sign['score'] <= 0.2 else 'fails'}, so a score here is the reward's, not the sign's.\n"
-        f"- The true reward reaches the expert: {true['score']:.3f} over {true['seeds']} seeds."
-    )
-    # The rows of the learned reward differ by mode: `state_action+signed` was the paper's loop with the
-    # benchmark's sign rule; `state_action` is `learned_reward` as the contrast default gives it (sign applied).
-    which = {"state_action+signed": "the paper's loop", "state_action": "the contrast default"}
-    for ln in (s for s in summary if s["condition"] == "learned"):
-        bar += (
-            f"\n- The learned reward of {which.get(ln['reward_mode'], ln['reward_mode'])} (`{ln['reward_mode']}`, "
-            f"{ln['n_demos']} demonstrations): {ln['score']:.3f} over {ln['seeds']} seed(s); per step it pays a random "
-            f"policy {ln['reward_random']:.2f} and the demonstrations {ln['reward_demo']:.2f}."
+def _fixed_horizon_line(target: str, agent: str, rows: dict[str, dict[str, Any]]) -> str:
+    """One bar line: the learned reward against the true reward and the sign-only control, for one target/agent."""
+    task = target.removeprefix("sb3_batchirl/FixedHorizon")
+    true, sign, learned = rows.get("true"), rows.get("sign"), rows.get("learned")
+    parts = [f"- {task}, {agent.upper()}:"]
+    if learned is not None:
+        demo, rand = learned["reward_demo"], learned["reward_random"]
+        parts.append(
+            f"learned {learned['score']:.3f} over {learned['seeds']} seed(s) ({learned['n_demos']} demonstrations; "
+            f"per step it pays the demonstrations {demo:.2f}, a random policy {rand:.2f})"
         )
+    if true is not None:
+        parts.append(f"true reward {true['score']:.3f} over {true['seeds']}")
+        if learned is not None:
+            gap = true["score"] - learned["score"]
+            parts.append(f"gap {gap:+.3f}: {'holds' if gap <= 0.05 else 'fails'} (bar: within 0.05)")
+    if learned is not None and task.startswith(("CartPole", "Acrobot")):
+        parts.append(f">= 0.9: {'holds' if learned['score'] >= 0.9 else 'fails'}")
+    if sign is not None:
+        within = "<=" if sign["score"] <= 0.2 else ">"
+        parts.append(f"sign-only control {sign['score']:.3f} over {sign['seeds']} ({within} 0.2)")
+    return parts[0] + " " + "; ".join(parts[1:]) + "."
+
+
+def transfer_fixed_horizon(g: ModuleType) -> Blocks:
+    """Agents trained without early ends, scored by the original task's true return: each target and agent's learned
+    reward (the default's ``learned_reward``, mode ``state_action``) against its true reward and sign control."""
+    summary = g._load("transfer_fixed_horizon/summary.json")["summary"]
+    groups: dict[tuple[str, str], dict[str, dict[str, Any]]] = {}
+    for row in summary:
+        if row["condition"] == "learned" and row["reward_mode"] != "state_action":
+            continue  # other modes of the learned reward stay in the table only
+        groups.setdefault((row["target"], row["agent"]), {})[row["condition"]] = row
+    bar = "\n".join(_fixed_horizon_line(t, a, rows) for (t, a), rows in sorted(groups.items()))
     return {
         "bar": bar,
         "table": g._md_table("transfer_fixed_horizon/table.md"),
-        "figure": g._figure("transfer_fixed_horizon/transfer.png", "fixed-horizon CartPole transfer"),
+        "figure": g._figure("transfer_fixed_horizon/transfer.png", "fixed-horizon transfer"),
         "files": g._files("transfer_fixed_horizon/summary.json", "transfer_fixed_horizon/runs.csv"),
         "versions": g._versions(None),
     }
