@@ -95,15 +95,17 @@ class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
     :param delta: stop when the validation action error of ``pi_i`` is below ``delta``
     :param accuracy_change_tol: stop when validation accuracy changes by less than this fraction between two
         consecutive IRL policies (paper: 5%); 0 disables the rule
-    :param weight_method: ``"discriminator"`` (a logistic regression on ``phi(s, a)``, the expert against the
-        contrast roll-outs, so ``R_w`` stays linear in ``phi``), ``"max_margin"`` (the QP over all earlier
+    :param weight_method: ``"discriminator"`` (a logistic regression, the expert against the contrast roll-outs,
+        on a basis of its own: by default quadratic in the state, :attr:`reward_features`; ``R_w`` is linear in
+        it), ``"max_margin"`` (the QP over all earlier
         policies, plus a constraint per contrast policy when ``contrast`` is set) or ``"projection"`` (Abbeel &
         Ng; no contrast). The default, chosen by ``benchmarks/reward_ranking.py``, is the discriminator
     :param contrast: contrast policies rolled out in a dynamics ensemble fitted on the demonstrations
         (:mod:`sb3_batchirl.irl.contrast`): ``"random"``, ``"pi0:EPS"`` (TRIL's ``pi_0`` with a share ``EPS`` of
         uniform random actions) or any policy object; None with ``weight_method="max_margin"`` is the paper's loop
     :param contrast_kwargs: :class:`~sb3_batchirl.irl.contrast.ContrastSettings` (horizon, starts, ensemble size,
-        stopping quantile, discriminator L2, the most transitions its closed-form fits read)
+        stopping quantile, the discriminator's L2, basis and background, the most transitions its closed-form fits
+        read)
     :param estimator: ``"dsfn"`` (the paper) or ``"lstd_mu"`` (the LSTD-mu baseline in the same loop)
     :param features: ``"tril"`` (the paper) or ``"handmade"`` (the paper's baseline features for the env)
     :param solver_steps: gradient steps of the offline Double DQN per iteration (warm-started across iterations)
