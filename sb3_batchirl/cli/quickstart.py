@@ -25,6 +25,22 @@ from sb3_batchirl.data.bundled import BUNDLED_ENVS, load_demonstrations
 from sb3_batchirl.irl.batch_irl import BatchIRL
 
 
+def _environment_line() -> str:
+    """The hardware and versions a figure was made with."""
+    import os
+    import platform
+
+    import stable_baselines3
+
+    from sb3_batchirl.version import __version__
+
+    return (
+        f"{platform.machine()}, {os.cpu_count()} CPUs, torch {th.__version__}, stable-baselines3 "
+        f"{stable_baselines3.__version__}, gymnasium {gym.__version__}, Python {platform.python_version()}, "
+        f"sb3_batchirl {__version__}"
+    )
+
+
 def plot_iterations(model: BatchIRL, path: Path) -> bool:
     """Feature-expectation distance and validation accuracy per IRL iteration; False without matplotlib."""
     try:
@@ -45,7 +61,8 @@ def plot_iterations(model: BatchIRL, path: Path) -> bool:
     ax2.set(xlabel="IRL iteration (0 = TRIL)", ylabel="validation action accuracy")
     for ax in (ax1, ax2):
         ax.set_xticks(its)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
+    fig.text(0.01, 0.01, _environment_line(), fontsize=7, color="grey")  # what made the figure, on the figure
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return True
