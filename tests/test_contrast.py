@@ -251,7 +251,8 @@ def test_background_states_spread_around_the_expert_within_the_bounds() -> None:
     states = rng.normal([0.0, 5.0], [1.0, 0.1], size=(2000, 2)).astype(np.float32)
     space = spaces.Box(np.array([-1.0, -np.inf]), np.array([np.inf, np.inf]), dtype=np.float32)
     noise = ctr.background_states(states, space, 20_000, width=3.0, seed=0)
-    assert noise.shape == (20_000, 2) and noise.dtype == np.float32 and noise[:, 0].min() == -1.0  # clipped below
+    assert noise.shape == (20_000, 2) and noise.dtype == np.float32
+    assert noise[:, 0].min() >= -1.0 and (noise[:, 0] == -1.0).mean() < 0.01  # outside dropped, not piled up
     assert noise[:, 1].mean() == pytest.approx(5.0, abs=0.01) and noise[:, 1].std() == pytest.approx(0.3, rel=0.03)
     np.testing.assert_array_equal(noise, ctr.background_states(states, space, 20_000, width=3.0, seed=0))
 

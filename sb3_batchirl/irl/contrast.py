@@ -382,14 +382,22 @@ def absorbing_states(train: DemonstrationBuffer, gamma: float) -> tuple[np.ndarr
 
 
 def background_states(states: np.ndarray, space: spaces.Box, n: int, width: float, seed: int | None) -> np.ndarray:
-    """``n`` states drawn around ``states``: Gaussian per entry, at their mean with ``width`` times their std,
-    clipped to the space's finite bounds (noise for :func:`discriminator_weights` to contrast the expert with)."""
+    """Up to ``n`` states drawn around ``states``: Gaussian per entry, at their mean with ``width`` times their std,
+    those outside the space's finite bounds dropped (noise for :func:`discriminator_weights` to contrast the expert
+    with). Dropped, not clipped: clipping would pile the noise up on the bounds, where goals often lie (MountainCar's
+    is at the position bound's edge), and teach the reward to avoid them.
+    """
     flat = np.asarray(states, dtype=np.float64).reshape(len(states), -1)
     rng = np.random.default_rng(None if seed is None else [seed, 1])  # a stream of its own: roll-outs stay as they were
-    draws = flat.mean(axis=0) + width * flat.std(axis=0) * rng.standard_normal((n, flat.shape[1]))
     low, high = space.low.reshape(-1).astype(np.float64), space.high.reshape(-1).astype(np.float64)
-    draws = np.clip(draws, np.where(np.isfinite(low), low, -np.inf), np.where(np.isfinite(high), high, np.inf))
-    return draws.astype(space.dtype).reshape(n, *space.shape)
+    kept: list[np.ndarray] = []
+    for _ in range(8):  # a few rounds of rejection; narrow spaces may still leave fewer than n
+        draws = flat.mean(axis=0) + width * flat.std(axis=0) * rng.standard_normal((n, flat.shape[1]))
+        kept.append(draws[np.all((draws >= low) & (draws <= high), axis=1)])
+        if sum(map(len, kept)) >= n:
+            break
+    inside = np.concatenate(kept)[:n]
+    return inside.astype(space.dtype).reshape(len(inside), *space.shape)
 
 
 def _discriminator_rows(
@@ -427,7 +435,7 @@ def _discriminator_rows(
         expert_w = np.ones(len(expert))
         contrast = np.concatenate([_features(feature_map, space, r.observations, r.paired_actions) for r in rollouts])
     contrast_w = np.full(len(contrast), 0.5 / len(contrast))
-    if background is not None and background[1] > 0:
+    if background is not None and background[1] > 0 and len(background[0]):
         noise = every_action(background[0], np.ones(len(background[0])))[0]
         contrast_w = np.concatenate(
             [contrast_w * (1.0 - background[1]), np.full(len(noise), 0.5 * background[1] / len(noise))]
