@@ -470,7 +470,7 @@ class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
                 self.gamma,
                 self.seed,
             )
-        self.run_state.reward_features = None if basis is fm else basis
+        self.run_state.reward_features = None if basis is None or basis is fm else basis.to(self.device)
         return gaps, w
 
     def _weights(self) -> MarginSolution:

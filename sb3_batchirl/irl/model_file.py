@@ -63,7 +63,8 @@ def restore_model_file(model: BatchIRL, header: dict[str, Any], tensors: dict[st
             f"{n_actions} actions and mu of {dim}"
         )
     run.feature_map = feature_map
-    run.reward_features = _reward_features(header, tensors, n_actions, run.history)
+    basis = _reward_features(header, tensors, n_actions, run.history)
+    run.reward_features = None if basis is None else basis.to(model.device)
 
 
 def _reward_features(
