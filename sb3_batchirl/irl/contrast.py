@@ -70,9 +70,9 @@ class ContrastSettings:
     :param discriminator_l2: L2 penalty of the logistic discriminator (``weight_method="discriminator"``)
     :param discriminator_features: the discriminator's basis, one of :data:`DISCRIMINATOR_FEATURES`: ``"phi"``
         (the IRL feature map) or ``"quadratic"`` (the standardised state and its pairwise products, plus the
-        action's one-hot). Measured on fixed-horizon CartPole (100 demonstrations, seed 0): fresh PPO scored
-        -0.02 on the reward linear in TRIL's ``phi``, which rose along the cart's position, a direction the
-        contrast never varies, and 1.00 on the quadratic one
+        action's one-hot). Measured on fixed-horizon CartPole (100 demonstrations): fresh PPO scored 0.04 (seed
+        0) on the reward linear in TRIL's ``phi``, which rose along the cart's position, a direction the contrast
+        never varies, and 1.00, 0.40 and 1.00 (seeds 0-2) on the quadratic one
     :param background_share: with a state basis, this share of the contrast's weight goes to background states
         drawn around the expert's (noise-contrastive estimation): every direction then gets a curvature that
         falls off the data, where the roll-outs alone leave some to chance. Measured on fixed-horizon CartPole:
