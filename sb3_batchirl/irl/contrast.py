@@ -28,6 +28,7 @@ from sb3_batchirl.common.preprocessing import obs_array_to_tensor
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.dynamics.ensemble import DynamicsModel, fit_dynamics
 from sb3_batchirl.features import MAX_QUADRATIC_OBS_DIM, StateActionFeatures, quadratic_feature_map
+from sb3_batchirl.irl.reward_transform import goal_states
 
 __all__ = [
     "DEFAULT_CONTRAST",
@@ -113,21 +114,18 @@ class ContrastSettings:
             minimum = 2 if name == "n_members" else 1
             if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
                 raise ValueError(f"contrast_kwargs['{name}'] must be an integer >= {minimum}, got {value!r}")
-        floor = settings.disagreement_floor
-        if isinstance(floor, bool) or not isinstance(floor, int | float) or not floor >= 0.0:
-            raise ValueError(
-                f"contrast_kwargs['disagreement_floor'] must be a number >= 0 (inf: never stop), got {floor!r}"
-            )
-        q, l2 = settings.disagreement_quantile, settings.discriminator_l2
-        if isinstance(q, bool) or not isinstance(q, int | float) or not 0.0 < q <= 1.0:
-            raise ValueError(f"contrast_kwargs['disagreement_quantile'] must be in (0, 1], got {q!r}")
-        if isinstance(l2, bool) or not isinstance(l2, int | float) or not 0.0 <= l2 < float("inf"):
-            raise ValueError(f"contrast_kwargs['discriminator_l2'] must be a finite number >= 0, got {l2!r}")
-        share, width = settings.background_share, settings.background_width
-        if isinstance(share, bool) or not isinstance(share, int | float) or not 0.0 <= share < 1.0:
-            raise ValueError(f"contrast_kwargs['background_share'] must be in [0, 1), got {share!r}")
-        if isinstance(width, bool) or not isinstance(width, int | float) or not 0.0 < width < float("inf"):
-            raise ValueError(f"contrast_kwargs['background_width'] must be a finite number > 0, got {width!r}")
+        inf = float("inf")
+        numbers: list[tuple[str, Callable[[float], bool], str]] = [
+            ("disagreement_floor", lambda v: v >= 0.0, "a number >= 0 (inf: never stop)"),
+            ("disagreement_quantile", lambda v: 0.0 < v <= 1.0, "in (0, 1]"),
+            ("discriminator_l2", lambda v: 0.0 <= v < inf, "a finite number >= 0"),
+            ("background_share", lambda v: 0.0 <= v < 1.0, "in [0, 1)"),
+            ("background_width", lambda v: 0.0 < v < inf, "a finite number > 0"),
+        ]
+        for name, ok, requirement in numbers:
+            value = getattr(settings, name)
+            if isinstance(value, bool) or not isinstance(value, int | float) or not ok(value):
+                raise ValueError(f"contrast_kwargs['{name}'] must be {requirement}, got {value!r}")
         if settings.discriminator_features not in DISCRIMINATOR_FEATURES:
             raise ValueError(
                 f"contrast_kwargs['discriminator_features'] must be one of {list(DISCRIMINATOR_FEATURES)}, got "
@@ -372,13 +370,11 @@ def absorbing_states(train: DemonstrationBuffer, gamma: float) -> tuple[np.ndarr
     :return: ``(observations, weights)`` of the terminal next states, (k, *obs_shape) and (k,); empty when no
         trajectory ends by termination or ``gamma`` is 1
     """
-    flat, lengths = train.flat(), train.trajectory_lengths().astype(np.float64)
-    last = train.traj_ends - 1
-    ended = flat["terminations"][last].astype(bool)
-    if gamma >= 1.0 or not ended.any():
-        return flat["next_observations"][:0], np.zeros(0)
-    t = lengths[ended]
-    return flat["next_observations"][last[ended]], t * gamma**t / (1.0 - gamma**t)
+    goals = goal_states(train)
+    if gamma >= 1.0:
+        return goals[:0], np.zeros(0)
+    t = train.trajectory_lengths()[train.traj_terminated].astype(np.float64)
+    return goals, t * gamma**t / (1.0 - gamma**t)
 
 
 def background_states(states: np.ndarray, space: spaces.Box, n: int, width: float, seed: int | None) -> np.ndarray:
@@ -521,8 +517,9 @@ def fit_discriminator(
     fit_rows = capped(train, settings, seed)
     background = None
     if quadratic:
-        states = fit_rows.flat()["next_observations"]
-        basis = quadratic_feature_map(fit_rows.flat()["observations"], train.n_actions)
+        fit_flat = fit_rows.flat()
+        states = fit_flat["next_observations"]
+        basis = quadratic_feature_map(fit_flat["observations"], train.n_actions)
         n = sum(int((r.steps >= 1).sum()) for r in rollouts)
         assert isinstance(train.observation_space, spaces.Box)  # the quadratic basis is for Box spaces only
         noise = background_states(states, train.observation_space, max(n, 1), settings.background_width, seed)

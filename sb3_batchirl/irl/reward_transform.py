@@ -27,13 +27,17 @@ from sb3_batchirl.common.policies import CHUNK_ROWS
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.rewards import LearnedReward
 
-__all__ = ["demonstrations_end_by_termination", "fit_reward_transform", "parse_reward_transform"]
+__all__ = ["demonstrations_end_by_termination", "fit_reward_transform", "goal_states", "parse_reward_transform"]
 
 
 def demonstrations_end_by_termination(demos: DemonstrationBuffer) -> bool:
     """Whether most trajectories end with a terminal transition (not a time-limit cut)."""
-    ends = demos.flat()["terminations"][demos.traj_ends - 1]
-    return bool(ends.mean() > 0.5)
+    return bool(demos.traj_terminated.mean() > 0.5)
+
+
+def goal_states(demos: DemonstrationBuffer) -> np.ndarray:
+    """The terminal next states of the trajectories that end by termination (their goals), (k, *obs_shape)."""
+    return demos.flat()["next_observations"][demos.traj_ends[demos.traj_terminated] - 1]
 
 
 def fit_reward_transform(raw: LearnedReward, demos: DemonstrationBuffer) -> dict[str, Any]:
@@ -51,7 +55,7 @@ def fit_reward_transform(raw: LearnedReward, demos: DemonstrationBuffer) -> dict
     # chunks give the values one pass gives (common.chunks)
     values = np.concatenate([raw(obs[r], actions[r]) for r in even_slices(len(actions), CHUNK_ROWS)])
     values = values.astype(np.float64)
-    goals = flat["next_observations"][demos.traj_ends - 1][flat["terminations"][demos.traj_ends - 1].astype(bool)]
+    goals = goal_states(demos)
     if len(goals):  # the goal states the demonstrations end in count as demonstration states (absorbing ones)
         values = np.concatenate([values, raw.all_actions(goals).reshape(-1).astype(np.float64)])
     scale = max(float(values.max() - values.min()), 1e-8)
