@@ -1,12 +1,16 @@
 """Does DSFN know what it does not know? Its intervals and support score against Monte Carlo.
 
-For each task, number of demonstrations and seed, one BatchIRL run (default settings) gives the data split, the
-feature map ``phi``, ``pi_0`` (TRIL), the IRL iterates and the reward weights ``w``. A fresh DSFN with BatchIRL's
-estimator settings is then warm-started through the policy set in order: the bundled expert, ``pi_0``, every
-iterate, the expert with 10% and 30% uniformly random actions, uniform random and "always action 0". Each result
-(``mu``, the nominal-90% interval, ``support``, whether :class:`~sb3_batchirl.dsfn.LowSupportWarning` fired, the
-time and the part of it spent on the interval) is written beside the Monte-Carlo ``mu`` of the same policy rolled
-out from the data's start states (``--mc-episodes`` episodes per start for stochastic policies, one otherwise).
+For each task, number of demonstrations and seed, one BatchIRL run (default settings) gives the data split,
+``pi_0`` (TRIL), the IRL iterates, the reward weights ``w`` and their basis ``phi`` (``model.reward_features``), so
+that ``w . mu`` is a policy's value under the learned (raw) reward. A fresh DSFN with BatchIRL's estimator
+settings and a dynamics ensemble fitted on the same training split (as the contrast step fits it; the walks last
+the task's time limit, as the Monte-Carlo returns do) is then warm-started through the policy set in order: the
+bundled expert, ``pi_0``, every iterate, the expert with 10% and 30% uniformly random actions, uniform random and
+"always action 0". Each result (``mu``, the nominal-90% interval, ``support``, whether
+:class:`~sb3_batchirl.dsfn.LowSupportWarning` fired, the time and the parts of it spent on the interval and on the
+model walks, and the network's own estimate ``mu_network``) is written beside the Monte-Carlo ``mu`` of the same
+policy rolled out from the data's start states (``--mc-episodes`` episodes per start for stochastic policies, one
+otherwise; as many model walks per start for every policy).
 
 One JSON file per case under ``--out-dir`` (a case already there is skipped: the run resumes); ``summary.json``
 pools every file found there. Run:
@@ -23,6 +27,7 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch as th
 
@@ -30,6 +35,8 @@ from benchmarks.dsfn_accuracy import epsilon_greedy
 from sb3_batchirl.data.bundled import load_demonstrations
 from sb3_batchirl.data.experts import load_expert
 from sb3_batchirl.dsfn import DSFN, LowSupportWarning
+from sb3_batchirl.dynamics import fit_dynamics
+from sb3_batchirl.irl.contrast import ContrastSettings, capped
 from sb3_batchirl.irl.estimators import EXPERT_DATA_DSFN
 from sb3_batchirl.irl.feature_expectations import rollout_feature_sums
 
@@ -65,10 +72,25 @@ def run_case(env_id: str, n_trajectories: int, seed: int, args: argparse.Namespa
     options = {} if args.n_iterations is None else {"n_iterations": args.n_iterations}
     model = BatchIRL("MlpPolicy", demos, seed=seed, device="cpu", **options).learn()
     irl_seconds = time.perf_counter() - began
-    train, fm, val = model.run_state.train, model.run_state.feature_map, model.run_state.val
+    train, fm, val = model.run_state.train, model.reward_features, model.run_state.val
     assert train is not None and fm is not None and val is not None  # learn() made them
     starts = train.flat()["observations"][train.traj_starts]
-    dsfn = DSFN(train, fm, gamma=model.gamma, validation_buffer=val, seed=seed, device="cpu", **EXPERT_DATA_DSFN)
+    settings = ContrastSettings.from_kwargs(model.contrast_kwargs)
+    dynamics = fit_dynamics(
+        capped(train, settings, seed), settings.n_members, seed, n_features=settings.dynamics_features
+    )
+    dsfn = DSFN(
+        train,
+        fm,
+        gamma=model.gamma,
+        validation_buffer=val,
+        seed=seed,
+        device="cpu",
+        dynamics=dynamics,
+        horizon=gym.spec(env_id).max_episode_steps,
+        n_walkers=args.mc_episodes,
+        **EXPERT_DATA_DSFN,
+    )
     rows = []
     for name, (policy, stochastic) in policy_set(model, env_id).items():
         with warnings.catch_warnings(record=True) as caught:
@@ -82,6 +104,7 @@ def run_case(env_id: str, n_trajectories: int, seed: int, args: argparse.Namespa
             {
                 "policy": name,
                 "mu": result.mu.tolist(),
+                "mu_network": np.asarray(result.mu_network).tolist(),
                 "low": low.tolist(),
                 "high": high.tolist(),
                 "mc_mu": runs.sums.mean(axis=0).tolist(),
@@ -92,6 +115,8 @@ def run_case(env_id: str, n_trajectories: int, seed: int, args: argparse.Namespa
                 "warned": any(issubclass(w.category, LowSupportWarning) for w in caught),
                 "seconds": result.train_seconds,
                 "interval_seconds": result.interval_seconds,
+                "model_seconds": result.model_seconds,
+                "model_share": result.model_share,
                 "steps": result.n_steps,
             }
         )
@@ -125,16 +150,17 @@ def format_row(row: dict[str, Any]) -> str:
     return (
         f"{row['policy']:>11}: covered {scores['covered']:.2f}  err {100 * scores['rel_err']:6.1f}%  "
         f"half-width {100 * scores['half_width']:7.1f}%  support {row['support']:.3f}  warned {row['warned']!s:5}  "
-        f"{row['seconds']:6.1f}s (interval {row['interval_seconds']:.3f}s)"
+        f"{row['seconds']:6.1f}s (interval {row['interval_seconds']:.3f}s, model {row['model_seconds']:.1f}s)"
     )
 
 
-def kendall_tau(case: dict[str, Any]) -> float:
-    """Kendall's tau-b between the policy set ranked by ``w . mu`` from DSFN and from Monte Carlo."""
+def kendall_tau(case: dict[str, Any], key: str = "mu") -> float:
+    """Kendall's tau-b between the policy set ranked by ``w . mu`` from DSFN (``key``: ``"mu"``, or the network's
+    ``"mu_network"``) and from Monte Carlo."""
     from scipy.stats import kendalltau
 
     w = np.asarray(case["weights"])
-    model = [float(w @ np.asarray(r["mu"])) for r in case["rows"]]
+    model = [float(w @ np.asarray(r[key])) for r in case["rows"]]
     truth = [float(w @ np.asarray(r["mc_mu"])) for r in case["rows"]]
     return float(kendalltau(model, truth).statistic)
 
@@ -163,10 +189,13 @@ def summarize(cases: list[dict[str, Any]]) -> dict[str, Any]:
                 expert_err.append(scores["rel_err"])
             if scores["half_width"] <= 0.1:
                 tight.append(scores["rel_err"])
-            ratios.append(row["seconds"] / max(row["seconds"] - row["interval_seconds"], 1e-12))
+            added = row["interval_seconds"] + row["model_seconds"]
+            ratios.append(row["seconds"] / max(row["seconds"] - added, 1e-12))
     taus: dict[str, list[float]] = {}
+    network_taus: dict[str, list[float]] = {}
     for case in cases:
         taus.setdefault(f"{case['env']}/{case['n_trajectories']}", []).append(kendall_tau(case))
+        network_taus.setdefault(f"{case['env']}/{case['n_trajectories']}", []).append(kendall_tau(case, "mu_network"))
     mono = [monotone(c) for c in cases]
     return {
         "cases": [f"{c['env']}/{c['n_trajectories']}/seed{c['seed']}" for c in cases],
@@ -178,6 +207,7 @@ def summarize(cases: list[dict[str, Any]]) -> dict[str, Any]:
         "tight_rel_err_max": max(tight, default=None),
         "tight_within_10pct": float(np.mean(np.asarray(tight) <= 0.1)) if tight else None,
         "kendall_tau": taus,
+        "kendall_tau_network_only": network_taus,
         "monotone_width": float(np.mean([m["width"] for m in mono])) if mono else None,
         "monotone_support": float(np.mean([m["support"] for m in mono])) if mono else None,
         "cost_ratio_median": float(np.median(ratios)) if ratios else None,

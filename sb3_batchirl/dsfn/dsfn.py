@@ -22,6 +22,7 @@ from sb3_batchirl.common.preprocessing import obs_array_to_tensor
 from sb3_batchirl.common.training import clip_grad_norm, torch_cpu_threads
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.dsfn.intervals import LowSupportWarning, StartBounds, start_bounds
+from sb3_batchirl.dsfn.model_continuation import DataWalk, model_continuation
 from sb3_batchirl.dsfn.model_rows import TransitionModel, with_model_rows
 from sb3_batchirl.dsfn.policies import (
     FeatureMap,
@@ -35,6 +36,7 @@ from sb3_batchirl.dsfn.policies import (
 )
 from sb3_batchirl.dsfn.result import DSFNResult
 from sb3_batchirl.dsfn.steps import StepPlan, predict, set_returns, step_batch, step_plan
+from sb3_batchirl.dynamics.ensemble import DynamicsModel
 
 __all__ = ["DSFN", "MODES", "DSFNResult", "LowSupportWarning"]
 
@@ -125,6 +127,13 @@ class DSFN:
     :param transition_model: ``(obs, actions) -> next obs`` (numpy, raw observations): adds, for every data state
         and every action the data did not take there, a row with the one-step target at the predicted next state
         (see :mod:`sb3_batchirl.dsfn.model_rows`); None trains on the data's rows only
+    :param dynamics: a dynamics model fitted on the same data (:func:`~sb3_batchirl.dynamics.fit_dynamics`): the
+        returned ``mu`` then follows the data while ``pi`` does and walks the model after ``pi`` leaves them
+        (:mod:`sb3_batchirl.dsfn.model_continuation`), in place of the network's extrapolation there; the network's
+        own estimate stays in ``DSFNResult.mu_network``. None: ``mu`` is the network's
+    :param horizon: with ``dynamics``, the steps of each walk (the episode's time limit, as a Monte-Carlo return
+        is cut); None walks until ``gamma^t < 1e-3``
+    :param n_walkers: with ``dynamics``, walks per start state
     :param min_support: :meth:`evaluate` warns (:class:`LowSupportWarning`) when the result's ``support`` is below
         this
     :param num_threads: torch threads while training (these tiny networks run fastest on one); None keeps torch's
@@ -160,6 +169,9 @@ class DSFN:
         feature_bounds: tuple[np.ndarray, np.ndarray] | None = None,
         start_estimate: str = "tree_backup",
         transition_model: TransitionModel | None = None,
+        dynamics: DynamicsModel | None = None,
+        horizon: int | None = None,
+        n_walkers: int = 10,
         min_support: float = 0.5,
         num_threads: int | None = 1,
         device: th.device | str = "auto",
@@ -172,7 +184,16 @@ class DSFN:
             raise ValueError(f"start_estimate must be one of {START_ESTIMATES}, got {start_estimate!r}")
         if not 0.0 <= min_support <= 1.0:
             raise ValueError(f"min_support must lie in [0, 1] (0 never warns), got {min_support!r}")
+        if (horizon is not None and (isinstance(horizon, bool) or int(horizon) != horizon or horizon < 1)) or not (
+            isinstance(n_walkers, int) and not isinstance(n_walkers, bool) and n_walkers >= 1
+        ):
+            raise ValueError(
+                f"horizon must be None or an integer >= 1 and n_walkers an integer >= 1; got {horizon!r}, {n_walkers!r}"
+            )
+        if dynamics is not None and not callable(getattr(dynamics, "step", None)):
+            raise TypeError(f"dynamics must have step(obs, actions, generator) (see fit_dynamics); got {dynamics!r}")
         self.start_estimate, self.min_support = start_estimate, float(min_support)
+        self.dynamics, self.horizon, self.n_walkers = dynamics, horizon, int(n_walkers)
         given = dict(learning_rate=learning_rate, tau=tau, trace=trace, residual=residual)
         given.update(support_weight=support_weight, clip_targets=clip_targets, max_grad_norm=max_grad_norm)
         given.update(plateau_decay=plateau_decay)
@@ -199,6 +220,7 @@ class DSFN:
         if validation_buffer is not None:
             self.val = transition_tensors(validation_buffer, self.feature_map, self.device)
         self.raw_start_obs = buffer.flat()["observations"][buffer.traj_starts]
+        self._walk = None if dynamics is None else DataWalk.from_buffer(buffer, self.seed)
         if transition_model is not None:  # after val: the stopping rule keeps measuring on the data's rows alone
             self.train = with_model_rows(
                 self.train, buffer.flat()["observations"], transition_model, self.feature_map, self._obs_space
@@ -322,9 +344,10 @@ class DSFN:
                 self.gamma,
             )
             bound_seconds = time.perf_counter() - bounds_began
+            walked = self._walk_model(policy, deterministic, raw if given else None)
         known = float(self.train.next_known.sum())
         result = DSFNResult(
-            mu=mu,
+            mu=mu if walked is None else walked.per_start.mean(axis=0),
             n_steps=steps,
             val_td_error=history[-1][1],
             train_seconds=time.perf_counter() - began,
@@ -333,15 +356,39 @@ class DSFN:
             clipped_fraction=clipped,
             history=tuple(history),
             **self._bound_fields(bounds, bound_seconds),
+            mu_network=mu,
+            model_share=None if walked is None else walked.model_share,
+            model_seconds=0.0 if walked is None else walked.seconds,
         )
         if result.support < self.min_support:
             warnings.warn(
                 f"DSFN: the policy leaves the data early (support {result.support:.2f} < {self.min_support}): its "
-                "mu is extrapolated where no data were seen; result.interval(0.9) says how far off it may be",
+                f"mu {'comes from the dynamics model' if self.dynamics is not None else 'is extrapolated'} where no "
+                "data were seen; result.interval(0.9) says how far off it may be",
                 LowSupportWarning,
                 stacklevel=2,
             )
         return result
+
+    def _walk_model(self, policy: Any, deterministic: bool, start_observations: np.ndarray | None) -> Any:
+        """The model continuation's estimate (None without ``dynamics``), seeded by the DSFN's seed."""
+        if self.dynamics is None or self._walk is None:
+            return None
+        return model_continuation(
+            policy,
+            self._walk,
+            self.dynamics,
+            self.feature_map,
+            self._obs_space,
+            self.gamma,
+            self.n_actions,
+            horizon=self.horizon,
+            n_walkers=self.n_walkers,
+            deterministic=deterministic,
+            seed=self.seed,
+            start_observations=start_observations,
+            device=self.device,
+        )
 
     def _bound_fields(self, bounds: StartBounds, seconds: float) -> dict[str, Any]:
         box = [b.double().cpu().numpy() for b in (self.low, self.high)]

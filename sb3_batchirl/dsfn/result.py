@@ -34,6 +34,10 @@ class DSFNResult:
     :param feasible_low: (d,) lower corner of the feasible box of ``mu``
     :param feasible_high: (d,) upper corner
     :param interval_seconds: the part of ``train_seconds`` spent on the bounds and the support
+    :param mu_network: (d,) the network's own estimate (equal to ``mu`` without a dynamics model)
+    :param model_share: with a dynamics model, the discounted share of the walks' steps taken in the model (0 when
+        ``pi`` follows the data throughout); None without one
+    :param model_seconds: the part of ``train_seconds`` spent walking the model
     """
 
     mu: np.ndarray
@@ -50,6 +54,9 @@ class DSFNResult:
     feasible_low: np.ndarray
     feasible_high: np.ndarray
     interval_seconds: float
+    mu_network: np.ndarray | None = None
+    model_share: float | None = None
+    model_seconds: float = 0.0
 
     def interval(self, level: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
         """``(low, high)``, each shaped like ``mu``: a confidence interval for ``mu^pi`` at nominal coverage ``level``
