@@ -3,7 +3,7 @@
 For each task, number of demonstrations and seed, one BatchIRL run (default settings) gives the data split,
 ``pi_0`` (TRIL), the IRL iterates, the reward weights ``w`` and their basis ``phi`` (``model.reward_features``), so
 that ``w . mu`` is a policy's value under the learned (raw) reward. A fresh DSFN with BatchIRL's estimator
-settings and a dynamics ensemble fitted on the same training split (as the contrast step fits it; the walks last
+settings and a dynamics ensemble fitted on the same training split (``WALK_DYNAMICS``; the walks last
 the task's time limit, as the Monte-Carlo returns do) is then warm-started through the policy set in order: the
 bundled expert, ``pi_0``, every iterate, the expert with 10% and 30% uniformly random actions, uniform random and
 "always action 0". Each result (``mu``, the nominal-90% interval, ``support``, whether
@@ -35,6 +35,7 @@ from benchmarks.dsfn_accuracy import epsilon_greedy
 from sb3_batchirl.data.bundled import load_demonstrations
 from sb3_batchirl.data.experts import load_expert
 from sb3_batchirl.dsfn import DSFN, LowSupportWarning
+from sb3_batchirl.dsfn.model_continuation import WALK_DYNAMICS
 from sb3_batchirl.dynamics import fit_dynamics
 from sb3_batchirl.irl.contrast import ContrastSettings, capped
 from sb3_batchirl.irl.estimators import EXPERT_DATA_DSFN
@@ -76,9 +77,7 @@ def run_case(env_id: str, n_trajectories: int, seed: int, args: argparse.Namespa
     assert train is not None and fm is not None and val is not None  # learn() made them
     starts = train.flat()["observations"][train.traj_starts]
     settings = ContrastSettings.from_kwargs(model.contrast_kwargs)
-    dynamics = fit_dynamics(
-        capped(train, settings, seed), settings.n_members, seed, n_features=settings.dynamics_features
-    )
+    dynamics = fit_dynamics(capped(train, settings, seed), settings.n_members, seed, **WALK_DYNAMICS)
     dsfn = DSFN(
         train,
         fm,

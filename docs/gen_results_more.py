@@ -119,8 +119,15 @@ def dsfn_intervals(g: ModuleType) -> Blocks:
     classes = [
         [k, f"{100 * v:.0f}%", f"{100 * s['warned_by_class'][k]:.0f}%"] for k, v in s["coverage_by_class"].items()
     ]
+    network = s.get("kendall_tau_network_only", {})
     taus = [
-        [key, len(v), ", ".join(f"{t:.2f}" for t in v), "holds" if min(v) >= 0.8 else "fails"]
+        [
+            key,
+            len(v),
+            ", ".join(f"{t:.2f}" for t in v),
+            "holds" if min(v) >= 0.8 else "fails",
+            ", ".join(f"{t:.2f}" for t in network.get(key, [])),
+        ]
         for key, v in sorted(s["kendall_tau"].items())
     ]
     cases = []
@@ -142,14 +149,14 @@ def dsfn_intervals(g: ModuleType) -> Blocks:
         f"{s['tight_rows']} rows whose interval is tight it is {g._pct(s['tight_rel_err_max'])} at most "
         f"({100 * s['tight_within_10pct']:.0f}% within 10%). Interval width and support fall monotonically with the "
         f"share of random actions in {100 * s['monotone_width']:.0f}% / {100 * s['monotone_support']:.0f}% of "
-        f"cases. The interval costs {s['cost_ratio_median']:.4f}x the time of `evaluate` without it (median; "
-        f"worst {s['cost_ratio_max']:.4f}x)."
+        f"cases. The interval and the model walks together cost {s['cost_ratio_median']:.3f}x the time of "
+        f"`evaluate` without them (median; worst {s['cost_ratio_max']:.3f}x)."
     )
     files = [f"dsfn_intervals/{c[0]}_n{c[1]}_seed{c[2]}.json" for c in cases]
     return {
         "bar": bar,
         "classes": g._table(["policy class", "coverage", "LowSupportWarning fired"], classes),
-        "tau": g._table(["env / demos", "seeds", "Kendall tau", "tau >= 0.8"], taus),
+        "tau": g._table(["env / demos", "seeds", "Kendall tau", "tau >= 0.8", "network's estimate alone"], taus),
         "accuracy": accuracy,
         "cases": g._table(["env", "demos", "seed", "policies", "support, lowest", "support, highest"], cases),
         "files": g._files("dsfn_intervals/summary.json", *files),

@@ -10,6 +10,7 @@ from gymnasium import spaces
 from sb3_batchirl.data import DemonstrationBuffer
 from sb3_batchirl.dsfn import DSFN
 from sb3_batchirl.dsfn.model_continuation import DataWalk, default_horizon, model_continuation
+from sb3_batchirl.dynamics import DynamicsEnsemble
 from tests.test_dsfn import onehot_features
 from tests.test_dsfn_intervals import END, GAMMA, N_A, N_S, ONE_STEP, P, eps_policy, expert_data, table_policy, true_mu
 
@@ -141,3 +142,26 @@ def test_data_without_terminal_transitions_never_end_a_walk() -> None:
     walk_view = DataWalk.from_buffer(chain_buffer(terminate=False))
     states = np.array([[0.5], [1.0], [3.0]])
     assert not walk_view.ends(states, np.ones(3, dtype=bool)).any()
+
+
+def test_ensemble_sample_is_one_members_prediction() -> None:
+    """``sample`` computes only the drawn member per row, and returns exactly what ``predict`` gives for it."""
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(-1.0, 1.0, size=(200, 2)).astype(np.float32)
+    actions = rng.integers(2, size=200)
+    nxt = (0.9 * obs + 0.1 * (2.0 * actions[:, None] - 1.0)).astype(np.float32)
+    demos = DemonstrationBuffer(
+        spaces.Box(-10.0, 10.0, (2,), np.float32),
+        spaces.Discrete(2),
+        observations=obs,
+        actions=actions,
+        next_observations=nxt,
+        terminations=np.zeros(200, dtype=bool),
+        truncations=np.ones(200, dtype=bool),
+        device="cpu",
+    )
+    model = DynamicsEnsemble(demos, n_members=3, n_features=32, seed=0)
+    drawn = model.sample(obs[:50], actions[:50], np.random.default_rng(5))
+    member = np.random.default_rng(5).integers(3, size=50)
+    every, _ = model.predict(obs[:50], actions[:50])
+    np.testing.assert_allclose(drawn, every[member, np.arange(50)], rtol=1e-12, atol=1e-12)

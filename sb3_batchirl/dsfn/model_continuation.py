@@ -41,7 +41,14 @@ from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.dsfn.policies import FeatureMap
 from sb3_batchirl.dynamics.ensemble import DynamicsModel
 
-__all__ = ["ContinuationEstimate", "DataWalk", "default_horizon", "model_continuation"]
+__all__ = ["WALK_DYNAMICS", "ContinuationEstimate", "DataWalk", "default_horizon", "model_continuation"]
+
+#: :func:`~sb3_batchirl.dynamics.fit_dynamics` settings for walks: a walk stays in the model for hundreds of steps
+#: off the data, where the contrast step's 256-feature members (one-step roll-outs near the data) are too coarse.
+#: On Acrobot (100 demonstrations), the one-step error on a uniform-random policy's states falls from 0.14-0.35 to
+#: 0.02-0.04 state-change stds, and on MountainCar the walks' ranking of the benchmark's policy set went from
+#: Kendall tau 0.71 to 1.0 (``benchmarks/dsfn_intervals.py``).
+WALK_DYNAMICS: dict[str, float | int] = {"n_features": 2048, "lengthscale": 2.0, "ridge": 1e-6}
 
 _TAIL = 1e-3  # horizon None: walk until gamma^t falls below this (688 steps at gamma 0.99)
 _LAST = 10  # per terminated trajectory, its last non-terminal next states join the neighbour set (the boundary)
@@ -99,10 +106,11 @@ class DataWalk:
             scale=(mean, std),
         )
 
-    def ends(self, next_obs: np.ndarray, model_ends: np.ndarray) -> np.ndarray:
+    def ends(self, next_obs: np.ndarray, model_ends: np.ndarray | None) -> np.ndarray:
         """(B,) whether each next state's nearest neighbour among the rule's data next states is terminal (the
         model's ``model_ends`` on ``Discrete`` observations)."""
         if self.neighbours is None:
+            assert model_ends is not None  # the model decides, so it was asked
             return np.asarray(model_ends, dtype=bool)
         if not self.neighbour_ends.any():
             return np.zeros(len(next_obs), dtype=bool)
@@ -198,7 +206,10 @@ def model_continuation(
         # Off the data: the model's next state and its termination
         off = idx[~follows]
         if off.size:
-            next_obs, done, _ = dynamics.step(state[off], actions[~follows], rng)
+            if walk.neighbours is not None and callable(getattr(dynamics, "sample", None)):  # one member per row
+                next_obs, done = dynamics.sample(state[off], actions[~follows], rng), None  # type: ignore[attr-defined]
+            else:
+                next_obs, done, _ = dynamics.step(state[off], actions[~follows], rng)
             state[off] = np.asarray(next_obs).reshape(state[off].shape)
             row[off] = -1
             alive[off[walk.ends(np.asarray(next_obs), done)]] = False

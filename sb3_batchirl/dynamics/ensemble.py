@@ -121,6 +121,19 @@ class DynamicsEnsemble:
         done = out[..., -1] if self.learns_terminations else np.zeros(out.shape[:2])
         return np.clip(nxt, self._low, self._high), done
 
+    def sample(self, observations: np.ndarray, actions: np.ndarray, generator: np.random.Generator) -> np.ndarray:
+        """One random member's predicted next observation per row, computing that member alone (a ``K``-th of
+        :meth:`step`'s cost; no termination score or disagreement): what a long model roll-out needs per step."""
+        obs = np.asarray(observations, dtype=np.float64).reshape(len(observations), -1)
+        x = self._inputs(obs, actions)
+        member = generator.integers(self.n_members, size=len(x))
+        delta = np.empty_like(obs)
+        for k in np.unique(member):
+            rows = member == k
+            delta[rows] = self._features(k, x[rows]) @ self._coef[k][:, :-1]
+        nxt = obs + self._delta_mean + delta * self._delta_std
+        return np.clip(nxt, self._low, self._high).reshape(len(obs), *self.obs_shape)
+
     def _disagreement(self, nxt: np.ndarray) -> np.ndarray:
         scaled = nxt / self._delta_std
         return np.linalg.norm(scaled - scaled.mean(axis=0), axis=2).max(axis=0)
