@@ -347,7 +347,7 @@ class DSFN:
             walked = self._walk_model(policy, deterministic, raw if given else None)
         known = float(self.train.next_known.sum())
         result = DSFNResult(
-            mu=mu if walked is None else walked.per_start.mean(axis=0),
+            mu=mu if walked is None else self._walked_mu(walked.per_start),
             n_steps=steps,
             val_td_error=history[-1][1],
             train_seconds=time.perf_counter() - began,
@@ -369,6 +369,14 @@ class DSFN:
                 stacklevel=2,
             )
         return result
+
+    def _walked_mu(self, per_start: np.ndarray) -> np.ndarray:
+        """The walks' mean, clamped to the feasible box like the network's estimates (``clip_targets``): a walk
+        that stays in the model far from the data may collect features beyond anything the data show."""
+        mu = per_start.mean(axis=0)
+        if not self.clip_targets:
+            return mu
+        return np.clip(mu, self.low.double().cpu().numpy(), self.high.double().cpu().numpy())
 
     def _walk_model(self, policy: Any, deterministic: bool, start_observations: np.ndarray | None) -> Any:
         """The model continuation's estimate (None without ``dynamics``), seeded by the DSFN's seed."""
