@@ -165,3 +165,16 @@ def test_ensemble_sample_is_one_members_prediction() -> None:
     member = np.random.default_rng(5).integers(3, size=50)
     every, _ = model.predict(obs[:50], actions[:50])
     np.testing.assert_allclose(drawn, every[member, np.arange(50)], rtol=1e-12, atol=1e-12)
+
+
+def test_the_walked_mu_is_clamped_to_the_feasible_box_like_the_networks() -> None:
+    """A box tighter than the walks' sums (a feature bound the walks exceed) clamps ``mu`` unless
+    ``clip_targets=False``."""
+    buffer = expert_data(100, seed=6)
+    bounds = (np.zeros(N_S + N_A), np.full(N_S + N_A, 0.01))  # phi reaches 1/sqrt(2): the sums exceed the box
+    policy = table_policy(eps_policy(0.5))
+    kwargs = dict(gamma=GAMMA, seed=0, dynamics=ExactModel(), feature_bounds=bounds, **ONE_STEP)
+    clamped = DSFN(buffer, onehot_features(N_S, N_A), **kwargs).evaluate(policy)
+    free = DSFN(buffer, onehot_features(N_S, N_A), clip_targets=False, **kwargs).evaluate(policy)
+    assert np.all(clamped.mu <= clamped.feasible_high + 1e-12) and np.all(clamped.mu >= clamped.feasible_low - 1e-12)
+    assert np.any(free.mu > free.feasible_high + 1e-6)

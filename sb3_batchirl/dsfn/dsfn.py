@@ -22,7 +22,7 @@ from sb3_batchirl.common.preprocessing import obs_array_to_tensor
 from sb3_batchirl.common.training import clip_grad_norm, torch_cpu_threads
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.dsfn.intervals import LowSupportWarning, StartBounds, start_bounds
-from sb3_batchirl.dsfn.model_continuation import DataWalk, model_continuation
+from sb3_batchirl.dsfn.model_continuation import DataWalk, check_walk_settings, model_continuation
 from sb3_batchirl.dsfn.model_rows import TransitionModel, with_model_rows
 from sb3_batchirl.dsfn.policies import (
     FeatureMap,
@@ -184,14 +184,7 @@ class DSFN:
             raise ValueError(f"start_estimate must be one of {START_ESTIMATES}, got {start_estimate!r}")
         if not 0.0 <= min_support <= 1.0:
             raise ValueError(f"min_support must lie in [0, 1] (0 never warns), got {min_support!r}")
-        if (horizon is not None and (isinstance(horizon, bool) or int(horizon) != horizon or horizon < 1)) or not (
-            isinstance(n_walkers, int) and not isinstance(n_walkers, bool) and n_walkers >= 1
-        ):
-            raise ValueError(
-                f"horizon must be None or an integer >= 1 and n_walkers an integer >= 1; got {horizon!r}, {n_walkers!r}"
-            )
-        if dynamics is not None and not callable(getattr(dynamics, "step", None)):
-            raise TypeError(f"dynamics must have step(obs, actions, generator) (see fit_dynamics); got {dynamics!r}")
+        check_walk_settings(dynamics, horizon, n_walkers)
         self.start_estimate, self.min_support = start_estimate, float(min_support)
         self.dynamics, self.horizon, self.n_walkers = dynamics, horizon, int(n_walkers)
         given = dict(learning_rate=learning_rate, tau=tau, trace=trace, residual=residual)
@@ -347,7 +340,7 @@ class DSFN:
             walked = self._walk_model(policy, deterministic, raw if given else None)
         known = float(self.train.next_known.sum())
         result = DSFNResult(
-            mu=mu if walked is None else self._walked_mu(walked.per_start),
+            mu=mu if walked is None else walked.clamped_mean(self.low, self.high) if self.clip_targets else walked.mean,
             n_steps=steps,
             val_td_error=history[-1][1],
             train_seconds=time.perf_counter() - began,
@@ -369,14 +362,6 @@ class DSFN:
                 stacklevel=2,
             )
         return result
-
-    def _walked_mu(self, per_start: np.ndarray) -> np.ndarray:
-        """The walks' mean, clamped to the feasible box like the network's estimates (``clip_targets``): a walk
-        that stays in the model far from the data may collect features beyond anything the data show."""
-        mu = per_start.mean(axis=0)
-        if not self.clip_targets:
-            return mu
-        return np.clip(mu, self.low.double().cpu().numpy(), self.high.double().cpu().numpy())
 
     def _walk_model(self, policy: Any, deterministic: bool, start_observations: np.ndarray | None) -> Any:
         """The model continuation's estimate (None without ``dynamics``), seeded by the DSFN's seed."""

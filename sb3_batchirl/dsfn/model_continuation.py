@@ -41,7 +41,14 @@ from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.dsfn.policies import FeatureMap
 from sb3_batchirl.dynamics.ensemble import DynamicsModel
 
-__all__ = ["WALK_DYNAMICS", "ContinuationEstimate", "DataWalk", "default_horizon", "model_continuation"]
+__all__ = [
+    "WALK_DYNAMICS",
+    "ContinuationEstimate",
+    "DataWalk",
+    "check_walk_settings",
+    "default_horizon",
+    "model_continuation",
+]
 
 #: :func:`~sb3_batchirl.dynamics.fit_dynamics` settings for walks: a walk stays in the model for hundreds of steps
 #: off the data, where the contrast step's 256-feature members (one-step roll-outs near the data) are too coarse.
@@ -127,6 +134,27 @@ class ContinuationEstimate:
     model_share: float  # discounted share of the walkers' steps taken in the model (0: all on the data)
     seconds: float
 
+    @property
+    def mean(self) -> np.ndarray:
+        """(d,) the estimate of ``mu^pi``: the mean over the start states."""
+        return self.per_start.mean(axis=0)
+
+    def clamped_mean(self, low: th.Tensor, high: th.Tensor) -> np.ndarray:
+        """:attr:`mean` clamped to the feasible box ``[low, high]`` of ``mu``, as DSFN clamps the network's
+        estimates: a walk that stays in the model far from the data may collect features beyond anything the data
+        show."""
+        return np.clip(self.mean, low.double().cpu().numpy(), high.double().cpu().numpy())
+
+
+def check_walk_settings(dynamics: Any, horizon: Any, n_walkers: Any) -> None:
+    """Raise an error naming the setting when ``dynamics``, ``horizon`` or ``n_walkers`` is malformed."""
+    if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1):
+        raise ValueError(f"horizon must be None or an integer >= 1 (the episode's time limit), got {horizon!r}")
+    if isinstance(n_walkers, bool) or not isinstance(n_walkers, int) or n_walkers < 1:
+        raise ValueError(f"n_walkers must be an integer >= 1, got {n_walkers!r}")
+    if dynamics is not None and not callable(getattr(dynamics, "step", None)):
+        raise TypeError(f"dynamics must have step(obs, actions, generator) (see fit_dynamics); got {dynamics!r}")
+
 
 def _sample(probs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """One action per row of a (B, A) probability table (inverse CDF; exact for one-hot rows)."""
@@ -170,9 +198,8 @@ def model_continuation(
     """
     began = time.perf_counter()
     device = th.device("cpu") if device is None else device
-    steps = default_horizon(gamma) if horizon is None else int(horizon)
-    if steps < 1 or n_walkers < 1:
-        raise ValueError(f"horizon and n_walkers must be >= 1, got {horizon!r}, {n_walkers!r}")
+    check_walk_settings(dynamics, horizon, n_walkers)
+    steps = default_horizon(gamma) if horizon is None else horizon
     rng = np.random.default_rng(seed)
     given = None if start_observations is None else np.asarray(start_observations)
     n_starts = len(walk.starts) if given is None else len(given)
