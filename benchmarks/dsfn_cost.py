@@ -4,7 +4,7 @@ One BatchIRL run (defaults) gives the data split, the reward basis and the polic
 :mod:`benchmarks.dsfn_intervals`. Two DSFNs with the same seed and settings, one plain and one with
 ``dynamics=`` (``WALK_DYNAMICS``, fitted here and timed), are warm-started through the set in turn, so both train
 the same network on the same minibatches; the difference is the walks. Writes
-``benchmarks/results/dsfn_intervals/cost.json``. Run:
+``benchmarks/results/dsfn_intervals/cost_<env>_n<n>.json``. Run:
 
     python -m benchmarks.dsfn_cost --env CartPole-v1 --n-trajectories 10 --seed 0
 """
@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "rows": rows,
     }
     Path(OUT).mkdir(parents=True, exist_ok=True)
-    (Path(OUT) / "cost.json").write_text(json.dumps(out, indent=1) + "\n")
+    (Path(OUT) / f"cost_{args.env}_n{args.n_trajectories}.json").write_text(json.dumps(out, indent=1) + "\n")
     print(
         f"total: plain {plain_total:.1f}s, walking {walking_total:.1f}s (fit {fit_seconds:.1f}s): {out['ratio']:.2f}x"
     )

@@ -152,7 +152,16 @@ def dsfn_intervals(g: ModuleType) -> Blocks:
         f"cases. The interval and the model walks together cost {s['cost_ratio_median']:.3f}x the time of "
         f"`evaluate` without them (median; worst {s['cost_ratio_max']:.3f}x)."
     )
-    files = [f"dsfn_intervals/{c[0]}_n{c[1]}_seed{c[2]}.json" for c in cases]
+    costs = sorted(p.name for p in (g.RESULTS / "dsfn_intervals").glob("cost_*.json"))
+    for name in costs:
+        c = g._load(f"dsfn_intervals/{name}")
+        accuracy += (
+            f"\n\nSide by side in one process (`benchmarks.dsfn_cost`, {c['env']}, {c['n_trajectories']} "
+            f"demonstrations, seed {c['seed']}): the policy set costs {c['plain_seconds']:.1f} s of `evaluate` "
+            f"without the walks and {c['walking_seconds']:.1f} s with them, the ensemble's fit "
+            f"({c['dynamics_fit_seconds']:.1f} s) included: {c['ratio']:.2f}x."
+        )
+    files = [f"dsfn_intervals/{c[0]}_n{c[1]}_seed{c[2]}.json" for c in cases] + [f"dsfn_intervals/{n}" for n in costs]
     return {
         "bar": bar,
         "classes": g._table(["policy class", "coverage", "LowSupportWarning fired"], classes),

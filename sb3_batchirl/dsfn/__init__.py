@@ -2,6 +2,7 @@
 
 from sb3_batchirl.dsfn.dsfn import DSFN, MODES, DSFNResult
 from sb3_batchirl.dsfn.intervals import LowSupportWarning
+from sb3_batchirl.dsfn.model_continuation import WALK_DYNAMICS
 from sb3_batchirl.dsfn.policies import SuccessorFeatureNetwork
 
-__all__ = ["DSFN", "MODES", "DSFNResult", "LowSupportWarning", "SuccessorFeatureNetwork"]
+__all__ = ["DSFN", "MODES", "WALK_DYNAMICS", "DSFNResult", "LowSupportWarning", "SuccessorFeatureNetwork"]
