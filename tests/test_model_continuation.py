@@ -111,16 +111,16 @@ def test_dynamics_without_step_is_refused() -> None:
         DSFN(expert_data(5, seed=0), onehot_features(N_S, N_A), gamma=GAMMA, dynamics=object(), **ONE_STEP)
 
 
-def chain_buffer(terminate: bool) -> DemonstrationBuffer:
-    """Two trajectories on a line: x goes 0, 0.1, ..., and ends at x' = 1.0 (terminal) or is cut there."""
-    obs = np.tile(np.arange(10) / 10.0, 2)[:, None].astype(np.float32)
-    nxt = np.tile(np.arange(1, 11) / 10.0, 2)[:, None].astype(np.float32)
-    ends = np.tile(np.arange(10) == 9, 2)
+def chain_buffer(terminate: bool, n_trajectories: int = 6) -> DemonstrationBuffer:
+    """Trajectories on a line: x goes 0, 0.1, ..., and ends at x' = 1.0 (terminal) or is cut there."""
+    obs = np.tile(np.arange(10) / 10.0, n_trajectories)[:, None].astype(np.float32)
+    nxt = np.tile(np.arange(1, 11) / 10.0, n_trajectories)[:, None].astype(np.float32)
+    ends = np.tile(np.arange(10) == 9, n_trajectories)
     return DemonstrationBuffer(
         spaces.Box(-5.0, 5.0, (1,), np.float32),
         spaces.Discrete(2),
         obs,
-        np.zeros(20, dtype=np.int64),
+        np.zeros(len(obs), dtype=np.int64),
         nxt,
         ends & terminate,
         ends & (not terminate),
@@ -128,14 +128,20 @@ def chain_buffer(terminate: bool) -> DemonstrationBuffer:
     )
 
 
-def test_box_walks_end_where_the_nearest_data_next_state_is_terminal() -> None:
-    """The boundary lies halfway between the data's last non-terminal next state (0.9) and the terminal one (1.0),
+def test_box_walks_end_where_most_nearest_data_next_states_are_terminal() -> None:
+    """The boundary lies between the data's last non-terminal next states (0.9) and the terminal ones (1.0),
     whatever the model's own termination flag says."""
     walk_view = DataWalk.from_buffer(chain_buffer(terminate=True))
     states = np.array([[-1.0], [0.5], [0.93], [0.97], [2.0]])
     never = np.zeros(len(states), dtype=bool)
     np.testing.assert_array_equal(walk_view.ends(states, never), [False, False, False, True, True])
     np.testing.assert_array_equal(walk_view.ends(states, ~never), [False, False, False, True, True])
+
+
+def test_one_terminal_neighbour_among_five_does_not_end_a_walk() -> None:
+    """Two terminal rows (two trajectories) are outvoted by the non-terminal ones next to them."""
+    walk_view = DataWalk.from_buffer(chain_buffer(terminate=True, n_trajectories=2))
+    assert not walk_view.ends(np.array([[0.97]]), np.ones(1, dtype=bool)).any()
 
 
 def test_data_without_terminal_transitions_never_end_a_walk() -> None:

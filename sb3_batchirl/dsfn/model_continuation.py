@@ -11,13 +11,14 @@ roll-out. Each walker starts at one of the data's start states and, at step ``t`
   moves to the logged next state; it stops where the data terminate, and goes on in the model where they were
   cut by a time limit before ``horizon``;
 - **off the data** (any other action, or already in the model): ``phi(s_t, a)`` is collected and the walker moves
-  to the model's next state (one random member per step, as MOPO rolls out). It stops where that state's nearest
-  neighbour among the data's next states (standardised) is terminal: the tasks' terminations are functions of the
-  next state, and a nearest-neighbour rule puts the boundary halfway between the data's last non-terminal and
-  their terminal states, where a class-balanced score (what the contrast roll-outs use) ends early (on
-  MountainCar, 97 predicted ends for 30 true ones, and 5% off in ``mu``). Data without terminal transitions never
-  terminate a walk. On ``Discrete`` observations (a state's next states may end or not) the model's own flag
-  decides.
+  to the model's next state (one random member per step, as MOPO rolls out). It stops where most of that state's
+  5 nearest neighbours among the data's next states (standardised) are terminal: the tasks' terminations are
+  functions of the next state, and the neighbours put the boundary between the data's last non-terminal and their
+  terminal states, where a class-balanced score (what the contrast roll-outs use) ends early (on MountainCar, 97
+  predicted ends for 30 true ones, and 5% off in ``mu``). One neighbour alone still ended Acrobot walks early
+  (near-expert policies 0.1-0.2 low in ``w . mu``, about half the gap to Monte Carlo; 5 close most of it). Data
+  without terminal transitions never terminate a walk. On ``Discrete`` observations (a state's next states may end
+  or not) the model's own flag decides.
 
 ``mu^pi ~ mean over walkers of sum_{t < horizon} gamma^t phi(s_t, a_t)``. A policy that follows the data gets the
 data's own discounted sums, exactly; one that leaves them gets the model's view of what follows, which is as
@@ -60,6 +61,7 @@ WALK_DYNAMICS: dict[str, float | int] = {"n_features": 2048, "lengthscale": 2.0,
 _TAIL = 1e-3  # horizon None: walk until gamma^t falls below this (688 steps at gamma 0.99)
 _LAST = 10  # per terminated trajectory, its last non-terminal next states join the neighbour set (the boundary)
 _OTHERS = 2000  # and at most this many of the data's other next states
+_VOTERS = 5  # a walk ends where most of this many nearest data next states are terminal
 
 
 def default_horizon(gamma: float) -> int:
@@ -114,8 +116,8 @@ class DataWalk:
         )
 
     def ends(self, next_obs: np.ndarray, model_ends: np.ndarray | None) -> np.ndarray:
-        """(B,) whether each next state's nearest neighbour among the rule's data next states is terminal (the
-        model's ``model_ends`` on ``Discrete`` observations)."""
+        """(B,) whether most of each next state's 5 nearest neighbours among the rule's data next states are
+        terminal (the model's ``model_ends`` on ``Discrete`` observations)."""
         if self.neighbours is None:
             assert model_ends is not None  # the model decides, so it was asked
             return np.asarray(model_ends, dtype=bool)
@@ -123,7 +125,8 @@ class DataWalk:
             return np.zeros(len(next_obs), dtype=bool)
         z = (np.asarray(next_obs, dtype=np.float64).reshape(len(next_obs), -1) - self.scale[0]) / self.scale[1]
         dist = th.cdist(th.as_tensor(z), th.as_tensor(self.neighbours))
-        return self.neighbour_ends[dist.argmin(dim=1).numpy()]
+        nearest = dist.topk(min(_VOTERS, dist.shape[1]), dim=1, largest=False).indices.numpy()
+        return self.neighbour_ends[nearest].mean(axis=1) > 0.5
 
 
 @dataclass(frozen=True)
