@@ -3,7 +3,7 @@
 One BatchIRL run (defaults) gives the data split, the reward basis and the policy set of
 :mod:`benchmarks.dsfn_intervals`. Two DSFNs with the same seed and settings, one plain and one with
 ``dynamics=`` (``WALK_DYNAMICS``, fitted here and timed), are warm-started through the set in turn, so both train
-the same network on the same minibatches; the difference is the walks. Writes
+the same network on the same minibatches; the difference is the walks (and the ensemble's fit). Writes
 ``benchmarks/results/dsfn_intervals/cost_<env>_n<n>.json``. Run:
 
     python -m benchmarks.dsfn_cost --env CartPole-v1 --n-trajectories 10 --seed 0
@@ -20,13 +20,10 @@ from typing import Any
 import gymnasium as gym
 import torch as th
 
-from benchmarks.dsfn_intervals import OUT, policy_set
+from benchmarks.dsfn_intervals import OUT, policy_set, walk_dynamics
 from sb3_batchirl.data.bundled import load_demonstrations
 from sb3_batchirl.dsfn import DSFN
-from sb3_batchirl.dsfn.model_continuation import WALK_DYNAMICS
-from sb3_batchirl.dynamics import fit_dynamics
 from sb3_batchirl.irl.batch_irl import BatchIRL
-from sb3_batchirl.irl.contrast import ContrastSettings, capped
 from sb3_batchirl.irl.estimators import EXPERT_DATA_DSFN
 
 
@@ -44,8 +41,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     assert train is not None and val is not None  # learn() made them
     common = dict(gamma=model.gamma, validation_buffer=val, seed=args.seed, device="cpu", **EXPERT_DATA_DSFN)
     began = time.perf_counter()
-    settings = ContrastSettings.from_kwargs(model.contrast_kwargs)
-    dynamics = fit_dynamics(capped(train, settings, args.seed), settings.n_members, args.seed, **WALK_DYNAMICS)
+    dynamics = walk_dynamics(model, train, args.seed)
     fit_seconds = time.perf_counter() - began
     plain = DSFN(train, model.reward_features, **common)  # type: ignore[arg-type]
     horizon = gym.spec(args.env).max_episode_steps

@@ -63,6 +63,12 @@ def policy_class(name: str) -> str:
     return "iterate" if name.startswith("iterate_") else name
 
 
+def walk_dynamics(model: Any, train: Any, seed: int) -> Any:
+    """The walks' ensemble: ``WALK_DYNAMICS`` on the rows the model's contrast step fits its own ensemble on."""
+    settings = ContrastSettings.from_kwargs(model.contrast_kwargs)
+    return fit_dynamics(capped(train, settings, seed), settings.n_members, seed, **WALK_DYNAMICS)
+
+
 def run_case(env_id: str, n_trajectories: int, seed: int, args: argparse.Namespace) -> dict[str, Any]:
     """One BatchIRL run and every policy of the set through one DSFN; a JSON-able dict."""
     from sb3_batchirl.irl.batch_irl import BatchIRL
@@ -76,8 +82,7 @@ def run_case(env_id: str, n_trajectories: int, seed: int, args: argparse.Namespa
     train, fm, val = model.run_state.train, model.reward_features, model.run_state.val
     assert train is not None and fm is not None and val is not None  # learn() made them
     starts = train.flat()["observations"][train.traj_starts]
-    settings = ContrastSettings.from_kwargs(model.contrast_kwargs)
-    dynamics = fit_dynamics(capped(train, settings, seed), settings.n_members, seed, **WALK_DYNAMICS)
+    dynamics = walk_dynamics(model, train, seed)
     dsfn = DSFN(
         train,
         fm,

@@ -22,7 +22,12 @@ from sb3_batchirl.common.preprocessing import obs_array_to_tensor
 from sb3_batchirl.common.training import clip_grad_norm, torch_cpu_threads
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.dsfn.intervals import LowSupportWarning, StartBounds, start_bounds
-from sb3_batchirl.dsfn.model_continuation import DataWalk, check_walk_settings, model_continuation
+from sb3_batchirl.dsfn.model_continuation import (
+    ContinuationEstimate,
+    DataWalk,
+    check_walk_settings,
+    model_continuation,
+)
 from sb3_batchirl.dsfn.model_rows import TransitionModel, with_model_rows
 from sb3_batchirl.dsfn.policies import (
     FeatureMap,
@@ -340,7 +345,7 @@ class DSFN:
             walked = self._walk_model(policy, deterministic, raw if given else None)
         known = float(self.train.next_known.sum())
         result = DSFNResult(
-            mu=mu if walked is None else walked.clamped_mean(self.low, self.high) if self.clip_targets else walked.mean,
+            mu=mu if walked is None else self._walked_mu(walked),
             n_steps=steps,
             val_td_error=history[-1][1],
             train_seconds=time.perf_counter() - began,
@@ -363,7 +368,13 @@ class DSFN:
             )
         return result
 
-    def _walk_model(self, policy: Any, deterministic: bool, start_observations: np.ndarray | None) -> Any:
+    def _walked_mu(self, walked: ContinuationEstimate) -> np.ndarray:
+        """The walks' ``mu``, clamped to the feasible box as the network's estimates are (``clip_targets``)."""
+        return walked.clamped_mean(self.low, self.high) if self.clip_targets else walked.mean
+
+    def _walk_model(
+        self, policy: Any, deterministic: bool, start_observations: np.ndarray | None
+    ) -> ContinuationEstimate | None:
         """The model continuation's estimate (None without ``dynamics``), seeded by the DSFN's seed."""
         if self.dynamics is None or self._walk is None:
             return None
