@@ -34,6 +34,7 @@ from sb3_batchirl.data.bundled import load_demonstrations
 from sb3_batchirl.data.experts import load_expert
 from sb3_batchirl.irl import contrast as ctr
 from sb3_batchirl.irl.reward_transform import fit_reward_transform
+from sb3_batchirl.rewards import transition_rewards
 
 RESULTS = Path(__file__).resolve().parent / "results" / "reward_ranking"
 ENVS = ("CartPole-v1", "MountainCar-v0", "Acrobot-v1")
@@ -63,13 +64,13 @@ FIELDS = [
 ]
 
 
-def simulator_steps(env_id: str, policy: str, episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Observations and actions of ``episodes`` simulator episodes of ``policy`` (the expert with a share of
-    uniform random actions: 0, 0.3 or 1)."""
+def simulator_steps(env_id: str, policy: str, episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Observations, actions and next observations of ``episodes`` simulator episodes of ``policy`` (the expert
+    with a share of uniform random actions: 0, 0.3 or 1)."""
     env = gym.make(env_id)
     expert = load_expert(env_id)
     rng = np.random.default_rng(seed)
-    obs_rows, act_rows = [], []
+    obs_rows, act_rows, next_rows = [], [], []
     for episode in range(episodes):
         obs, _ = env.reset(seed=seed * 1000 + episode)
         done = False
@@ -82,8 +83,9 @@ def simulator_steps(env_id: str, policy: str, episodes: int, seed: int) -> tuple
             obs_rows.append(obs)
             act_rows.append(action)
             obs, _, terminated, truncated, _ = env.step(action)
+            next_rows.append(obs)
             done = terminated or truncated
-    return np.array(obs_rows), np.array(act_rows)
+    return np.array(obs_rows), np.array(act_rows), np.array(next_rows)
 
 
 def default_reward_of(model: BatchIRL) -> LearnedReward:
@@ -102,17 +104,18 @@ def default_reward_of(model: BatchIRL) -> LearnedReward:
         model.seed,
         model.gamma,
     )
-    raw = LearnedReward(basis, w, model.observation_space)
+    raw = LearnedReward(basis, w, model.observation_space, next_state=True)  # the quadratic basis: BatchIRL's
     t = fit_reward_transform(raw, train)
+    clip = (t["low"], t["high"])
     return LearnedReward(
-        basis, w, model.observation_space, shift=t["shift"], scale=t["scale"], clip=(t["low"], t["high"])
+        basis, w, model.observation_space, shift=t["shift"], scale=t["scale"], clip=clip, next_state=True
     )
 
 
 def _row(
     env_id: str, n: int, seed: int, config: str, model: BatchIRL, reward: Any, steps: dict[str, Any], seconds: float
 ) -> dict[str, Any]:
-    rewards = {p: float(np.mean(reward(*steps[p]))) for p in POLICIES}
+    rewards = {p: float(np.mean(transition_rewards(reward, *steps[p]))) for p in POLICIES}
     derived = config == "default" and model.contrast is None  # a paper run's model: the default reward derived
     return {
         "env": env_id,
@@ -188,9 +191,11 @@ def cost(seed: int = 0, episodes: int = 10) -> tuple[dict[str, Any], list[dict[s
         models[config] = BatchIRL("MlpPolicy", demos, seed=seed, device="cpu", **CONFIGS[config]).learn()
         times.setdefault(config, []).append(time.perf_counter() - began)
     ratio = float(np.mean(times["default"]) / np.mean(times["paper"]))
-    obs = demos.flat()["observations"]
+    flat = demos.flat()
+    obs, landed = flat["observations"], flat["next_observations"]
     actions = np.random.default_rng(0).integers(demos.n_actions, size=len(obs))
-    diff = np.abs(default_reward_of(models["paper"])(obs, actions) - models["default"].learned_reward(obs, actions))
+    derived = transition_rewards(default_reward_of(models["paper"]), obs, actions, landed)
+    diff = np.abs(derived - transition_rewards(models["default"].learned_reward, obs, actions, landed))
     steps = {p: simulator_steps("CartPole-v1", p, episodes, seed) for p in POLICIES}
     rows = [_row("CartPole-v1", 10, seed, c, m, m.learned_reward, steps, times[c][0]) for c, m in models.items()]
     return {

@@ -171,8 +171,12 @@ def build_jobs(st: dict[str, Any]) -> list[Job]:
 
 
 def irl_path(out: str | Path, env_id: str, n_demos: int, seed: int, irl: dict[str, Any]) -> Path:
-    """Cache file of the BatchIRL model of ``(env, n_demos, seed)`` under this IRL config."""
-    return Path(out) / "models" / f"{env_id.replace('/', '_')}_n{n_demos}_s{seed}_{config_hash(irl)}.zip"
+    """Cache file of the BatchIRL model of ``(env, n_demos, seed)`` under this IRL config and model-file version
+    (a file of an older version gives the reward that version defined)."""
+    from sb3_batchirl.irl.batch_irl import BATCHIRL_FILE_VERSION
+
+    key = config_hash({**irl, "batchirl_file_version": BATCHIRL_FILE_VERSION})
+    return Path(out) / "models" / f"{env_id.replace('/', '_')}_n{n_demos}_s{seed}_{key}.zip"
 
 
 def train_irl(spec: tuple[str, int, int, dict[str, Any], str]) -> str:
@@ -216,7 +220,7 @@ def _reward_check(reward: ModeReward, demos: DemonstrationBuffer, target: str, s
     env = gym.make(target)
     env.action_space.seed(seed)
     means = [
-        float(reward(f["observations"], f["actions"]).mean())
+        float(reward(f["observations"], f["actions"], f["next_observations"]).mean())
         for f in (demos.flat(), collect_demonstrations(random_policy(env), env, 5, seed=seed).flat())
     ]
     return {"reward_demo": means[0], "reward_random": means[1]}

@@ -72,6 +72,7 @@ class ModeReward:
         if base not in BASES or not scale > 0:
             raise ValueError(f"base must be one of {BASES} and scale > 0")
         self.reward = reward
+        self.next_state = bool(getattr(reward, "next_state", False))  # it scores where actions lead: pass s' on
         self.base = base
         self.shift = float(shift)
         self.scale = float(scale)
@@ -82,12 +83,24 @@ class ModeReward:
         raw = table.max(axis=1) if self.base == "state_max" else table.mean(axis=1)
         return ((raw - self.shift) / self.scale).astype(np.float32)
 
-    def __call__(self, observations: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    def __call__(
+        self,
+        observations: np.ndarray,
+        actions: np.ndarray,
+        next_observations: np.ndarray | None = None,
+        dones: Any = None,
+    ) -> np.ndarray:
         if self.base == "state_action":
-            return ((self.reward(observations, actions) - self.shift) / self.scale).astype(np.float32)
+            landed = next_observations if self.next_state else None
+            if landed is None:
+                raw = self.reward(observations, actions)
+            else:
+                raw = self.reward(observations, actions, landed, dones)  # type: ignore[call-arg]
+            return ((raw - self.shift) / self.scale).astype(np.float32)
         if len(np.asarray(actions).reshape(-1)) != len(observations):
             raise ValueError(f"got {len(observations)} observations but {np.asarray(actions).size} actions")
-        return self.state_value(observations)
+        scored = next_observations if self.next_state and next_observations is not None else observations
+        return self.state_value(scored)
 
 
 def make_reward(learned: TableReward, mode: str, demos: DemonstrationBuffer) -> tuple[ModeReward, bool]:
@@ -103,7 +116,7 @@ def make_reward(learned: TableReward, mode: str, demos: DemonstrationBuffer) -> 
     reward = ModeReward(learned, base)
     if transforms & {"normalised", "signed"}:
         flat = demos.flat()
-        values = reward(flat["observations"], flat["actions"]).astype(np.float64)
+        values = reward(flat["observations"], flat["actions"], flat["next_observations"]).astype(np.float64)
         shift, scale = float(values.mean()), max(float(values.std()), 1e-8)
         if "signed" in transforms:  # did the expert end its episodes (goal reached) or keep going (cut by the limit)?
             ends = flat["terminations"][np.cumsum(demos.trajectory_lengths()) - 1]

@@ -41,6 +41,7 @@ from sb3_batchirl.common.save_util import ModelFileError, load_archive, save_arc
 from sb3_batchirl.common.type_aliases import RewardFn
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.data.io import DemonstrationFileError
+from sb3_batchirl.rewards import transition_rewards
 
 _ACTIVATION_NAMES = {cls: name for name, cls in ACTIVATIONS.items()}
 _REWARD_CHUNK = 1 << 18  # transitions per reward_fn call when relabelling big data
@@ -148,7 +149,8 @@ def as_demonstration_buffer(buffer: Any, name: str = "buffer") -> DemonstrationB
 
 
 def relabel_rewards(buffer: DemonstrationBuffer, reward_fn: RewardFn | None, device: th.device) -> th.Tensor:
-    """(N,) float32 rewards of every transition: ``reward_fn(raw obs, actions)`` in one vectorised call, or the
+    """(N,) float32 rewards of every transition: ``reward_fn(raw obs, actions)`` (with the next observations for
+    a reward that scores them, :func:`~sb3_batchirl.rewards.transition_rewards`) a chunk at a time, or the
     buffer's own rewards when ``reward_fn`` is None.
 
     :raises ValueError: if the result is not N finite numbers, or the buffer has no rewards to fall back on
@@ -162,9 +164,10 @@ def relabel_rewards(buffer: DemonstrationBuffer, reward_fn: RewardFn | None, dev
     obs, actions = flat["observations"], flat["actions"]
     # A reward is a function of one (s, a): on big data it is asked a chunk at a time, which bounds the memory
     # of what it computes on the way (the whole feature table phi(s, a) of 1e6 transitions is 260 MB).
-    chunks = [(obs[r], actions[r]) for r in even_slices(n, _REWARD_CHUNK)]
-    parts = [np.asarray(reward_fn(o, a)) for o, a in chunks]
-    for (o, _), part in zip(chunks, parts, strict=True):
+    nxt = flat["next_observations"]
+    chunks = [(obs[r], actions[r], nxt[r]) for r in even_slices(n, _REWARD_CHUNK)]
+    parts = [transition_rewards(reward_fn, o, a, s) for o, a, s in chunks]
+    for (o, _, _), part in zip(chunks, parts, strict=True):
         if part.shape != (len(o),) or not np.issubdtype(part.dtype, np.number):
             got = f"{part.dtype} {part.shape}" if len(parts) == 1 else f"{part.dtype} {part.shape} for {len(o)} of them"
             raise ValueError(f"reward_fn must return {n} numbers of shape ({n},), got {got}")

@@ -2,7 +2,9 @@
 
 ``LearnedReward`` is a plain callable ``(obs, actions) -> rewards`` (numpy in, numpy out, batched), a
 :class:`~sb3_batchirl.common.type_aliases.RewardFn`, so any code can use it; it also takes imitation's
-``(obs, acts, next_obs, dones)`` call, so it can stand wherever imitation wants a ``RewardFn``.
+``(obs, acts, next_obs, dones)`` call, so it can stand wherever imitation wants a ``RewardFn``. A reward made
+with ``next_state=True`` pays a transition for the state it leads to, ``R(s, a, s') = w . phi(s')``: the wrappers
+and the offline learners hand it ``s'`` (they read the reward's ``next_state`` attribute).
 ``LearnedRewardWrapper`` (a gymnasium env) and ``LearnedRewardVecEnvWrapper`` (an SB3 VecEnv) replace the
 env's reward by it and keep the original in ``info["original_reward"]``, so any SB3 algorithm can train
 online on the learned reward while you still score the true return.
@@ -23,7 +25,22 @@ from sb3_batchirl.common.preprocessing import obs_array_to_tensor
 from sb3_batchirl.common.type_aliases import RewardFn
 from sb3_batchirl.features import StateActionFeatures
 
-__all__ = ["LearnedReward", "LearnedRewardVecEnvWrapper", "LearnedRewardWrapper"]  # RewardFn: common.type_aliases
+__all__ = [  # RewardFn: common.type_aliases
+    "LearnedReward",
+    "LearnedRewardVecEnvWrapper",
+    "LearnedRewardWrapper",
+    "transition_rewards",
+]
+
+
+def transition_rewards(
+    reward_fn: RewardFn, observations: np.ndarray, actions: np.ndarray, next_observations: np.ndarray
+) -> np.ndarray:
+    """``reward_fn``'s rewards of a batch of transitions: ``(obs, actions, next_obs, None)`` for a reward that
+    declares ``next_state = True`` (it scores where the action leads), ``(obs, actions)`` for any other."""
+    if getattr(reward_fn, "next_state", False):
+        return np.asarray(reward_fn(observations, actions, next_observations, None))  # type: ignore[call-arg]
+    return np.asarray(reward_fn(observations, actions))
 
 
 class LearnedReward:
@@ -36,6 +53,11 @@ class LearnedReward:
     :param shift: subtracted from ``w . phi`` (0: the raw reward)
     :param scale: then divides it (> 0, so the ranking of any two policies is that of the raw reward)
     :param clip: ``(low, high)`` bounds of ``w . phi``, applied first (None: unbounded)
+    :param next_state: score a transition by the state it leads to: with ``next_observations`` given, ``phi`` is
+        computed on them (``phi`` should then be a state basis, whose action part carries no weight). Called with
+        ``(obs, actions)`` alone, such a reward scores ``obs`` itself. An action's effect then shows in the
+        reward of the step it is taken in, not one step later; this is how BatchIRL's discriminator reward is
+        defined (it is fitted to the states actions lead to)
     """
 
     def __init__(
@@ -47,6 +69,7 @@ class LearnedReward:
         shift: float = 0.0,
         scale: float = 1.0,
         clip: tuple[float, float] | None = None,
+        next_state: bool = False,
     ) -> None:
         w = np.asarray(weights, dtype=np.float64)
         if w.shape != (feature_map.dim,) or not np.all(np.isfinite(w)):
@@ -58,6 +81,7 @@ class LearnedReward:
         self.shift, self.scale = float(shift), float(scale)
         self.clip = None if clip is None else (float(clip[0]), float(clip[1]))
         self.feature_map = feature_map
+        self.next_state = bool(next_state)
         self.weights = w
         self.observation_space = observation_space
         self.device = th.device(device)
@@ -75,12 +99,18 @@ class LearnedReward:
 
         :param observations: the states ``s`` the actions were taken in
         :param actions: the actions ``a``
-        :param next_observations: accepted for imitation's ``RewardFn`` call ``(obs, acts, next_obs, dones)``;
-            ``R(s, a)`` does not read it (only its length is checked)
-        :param dones: likewise accepted and only checked for length
+        :param next_observations: the states ``s'`` the actions led to (imitation's ``RewardFn`` call ``(obs, acts,
+            next_obs, dones)``); scored instead of ``observations`` when the reward was made with ``next_state``,
+            otherwise only its length is checked
+        :param dones: accepted and only checked for length
         """
         raw = np.asarray(observations)
         single = raw.shape == tuple(self.observation_space.shape or ()) and np.ndim(actions) == 0
+        if self.next_state and next_observations is not None:
+            landed = np.asarray(next_observations)
+            if landed.shape != raw.shape:
+                raise ValueError(f"next_observations must have the observations' shape {raw.shape}, got {landed.shape}")
+            raw = landed
         obs = obs_array_to_tensor(raw[None] if single else raw, self.observation_space, self.device)
         acts = th.as_tensor(np.asarray(actions).reshape(-1), device=self.device).long()
         if acts.shape[0] != obs.shape[0]:
@@ -113,7 +143,8 @@ class LearnedReward:
 
 
 class LearnedRewardWrapper(gym.Wrapper):
-    """Replace a gymnasium env's reward by ``reward_fn(s, a)``; the env's own reward goes to ``info``.
+    """Replace a gymnasium env's reward by ``reward_fn(s, a)`` (``reward_fn(s, a, s')`` for a reward with
+    ``next_state``); the env's own reward goes to ``info``.
 
     :param env: the env to wrap
     :param reward_fn: a batched reward ``(obs, actions) -> rewards`` such as ``model.learned_reward``
@@ -133,8 +164,10 @@ class LearnedRewardWrapper(gym.Wrapper):
         if self._last_obs is None:
             raise RuntimeError("call reset() before step()")
         obs, reward, terminated, truncated, info = self.env.step(action)
-        # R(s, a) is a function of the state the action was taken in, not of the state it led to.
-        learned = float(self.reward_fn(np.asarray(self._last_obs)[None], np.asarray(action).reshape(1))[0])
+        landed = np.asarray(obs)[None]
+        learned = float(
+            transition_rewards(self.reward_fn, np.asarray(self._last_obs)[None], np.reshape(action, 1), landed)[0]
+        )
         info = dict(info)
         info["original_reward"] = reward
         self._last_obs = obs
@@ -162,7 +195,11 @@ class LearnedRewardVecEnvWrapper(VecEnvWrapper):
         obs, rewards, dones, infos = self.venv.step_wait()
         if self._last_obs is None or self._actions is None:
             raise RuntimeError("call reset() before step()")
-        learned = np.asarray(self.reward_fn(self._last_obs, self._actions.reshape(len(rewards))), dtype=np.float32)
+        landed = np.array(obs, copy=True)
+        for i in np.flatnonzero(dones):  # after an auto-reset, where the action led is the terminal observation
+            landed[i] = infos[i]["terminal_observation"]
+        actions = self._actions.reshape(len(rewards))
+        learned = transition_rewards(self.reward_fn, self._last_obs, actions, landed).astype(np.float32)
         for info, original in zip(infos, rewards):
             info["original_reward"] = float(original)
         # After an auto-reset ``obs`` is already the next episode's first state, which is where the

@@ -308,8 +308,9 @@ def mountaincar() -> BatchIRL:
 def test_learned_reward_is_standardised_with_the_datas_sign(mountaincar: BatchIRL) -> None:
     assert mountaincar.weight_method == "discriminator" and mountaincar.reward_transform is not None
     flat = mountaincar.run_state.train.flat()
-    reward = mountaincar.learned_reward(flat["observations"], flat["actions"]).astype(np.float64)
-    raw = mountaincar.learned_reward_raw(flat["observations"], flat["actions"]).astype(np.float64)
+    steps = flat["observations"], flat["actions"], flat["next_observations"]  # a step is paid for where it leads
+    reward = mountaincar.learned_reward(*steps).astype(np.float64)
+    raw = mountaincar.learned_reward_raw(*steps).astype(np.float64)
     # MountainCar's demonstrations end at the goal: a cost, <= 0 on every demonstration step and goal state (the
     # best of them at 0), scaled by the range of the steps and goals together (spanning [-1, 0]).
     goals = flat["next_observations"][mountaincar.run_state.train.traj_ends - 1]
@@ -370,6 +371,10 @@ def test_model_files_keep_the_reward_and_old_files_load(mountaincar: BatchIRL, t
     acts = np.zeros(64, dtype=np.int64)
     np.testing.assert_array_equal(loaded.learned_reward(obs, acts), mountaincar.learned_reward(obs, acts))
     assert loaded.contrast == ctr.DEFAULT_CONTRAST and loaded.best_iteration == mountaincar.best_iteration
+    # The quadratic discriminator's reward scores where actions lead, and the file says so.
+    assert mountaincar.reward_scores_next_state and loaded.reward_scores_next_state
+    landed = mountaincar.run_state.train.flat()["next_observations"][:64]
+    np.testing.assert_array_equal(loaded.learned_reward(obs, acts, landed), loaded.learned_reward(landed, acts))
     assert loaded.reward_features is not None and mountaincar.reward_features is not None
     assert loaded.reward_features.config() == mountaincar.reward_features.config()
     with zipfile.ZipFile(path) as archive:
@@ -386,6 +391,14 @@ def test_model_files_keep_the_reward_and_old_files_load(mountaincar: BatchIRL, t
                 archive.writestr(name, data)
     with pytest.raises(ValueError, match="no reward_features tensors"):
         BatchIRL.load(lost, device="cpu")
+    v3_header = {**header, "batchirl_version": 3}  # before version 4 the reward scored the state itself
+    v3_path = tmp_path / "v3.zip"
+    with zipfile.ZipFile(v3_path, "w") as archive:
+        for name, data in {**members, "header.json": json.dumps(v3_header).encode()}.items():
+            archive.writestr(name, data)
+    v3 = BatchIRL.load(v3_path, device="cpu")
+    assert not v3.reward_scores_next_state
+    np.testing.assert_array_equal(v3.learned_reward(obs, acts, landed), loaded.learned_reward(obs, acts))
     for version, expect in ((BATCHIRL_FILE_VERSION + 1, "newer"), (None, "old")):
         old = dict(header)
         if version is None:  # a file from before contrast: v1, no transform, the paper's loop

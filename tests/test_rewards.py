@@ -9,15 +9,16 @@ import torch as th
 from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_batchirl.features import StateActionFeatures
-from sb3_batchirl.rewards import LearnedReward, LearnedRewardVecEnvWrapper, LearnedRewardWrapper
+from sb3_batchirl.rewards import LearnedReward, LearnedRewardVecEnvWrapper, LearnedRewardWrapper, transition_rewards
 
 
-def _reward(seed: int = 0) -> LearnedReward:
+def _reward(seed: int = 0, next_state: bool = False) -> LearnedReward:
     th.manual_seed(seed)
     layer = th.nn.Sequential(th.nn.Linear(4, 8), th.nn.Tanh())
     fm = StateActionFeatures(layer, state_dim=8, n_actions=2, state_norm_bound=np.sqrt(8))
     w = np.random.default_rng(seed).normal(size=fm.dim)
-    return LearnedReward(fm, w / np.linalg.norm(w), gym.make("CartPole-v1").observation_space)
+    space = gym.make("CartPole-v1").observation_space
+    return LearnedReward(fm, w / np.linalg.norm(w), space, next_state=next_state)
 
 
 def test_feature_norm_bounded() -> None:
@@ -89,3 +90,49 @@ def test_sb3_trains_on_wrapped_env() -> None:
 
     env = LearnedRewardWrapper(gym.make("CartPole-v1"), _reward())
     PPO("MlpPolicy", env, n_steps=64, batch_size=32, n_epochs=1, seed=0).learn(64)
+
+
+def test_next_state_reward_scores_where_the_action_leads() -> None:
+    reward, plain = _reward(next_state=True), _reward()
+    rng = np.random.default_rng(3)
+    obs, next_obs = rng.normal(size=(2, 6, 4)).astype(np.float32)
+    acts = np.array([0, 1, 1, 0, 1, 0])
+    np.testing.assert_array_equal(reward(obs, acts, next_obs), plain(next_obs, acts))
+    np.testing.assert_array_equal(reward(obs, acts), plain(obs, acts))  # no s' given: the state itself
+    np.testing.assert_array_equal(transition_rewards(reward, obs, acts, next_obs), plain(next_obs, acts))
+    np.testing.assert_array_equal(transition_rewards(plain, obs, acts, next_obs), plain(obs, acts))
+    assert reward(obs[0], acts[0], next_obs[0]) == plain(next_obs[0], acts[0])
+    with pytest.raises(ValueError, match="next_observations must have the observations' shape"):
+        reward(obs, acts, next_obs[:, :3])
+
+
+def test_wrappers_hand_a_next_state_reward_where_the_action_led() -> None:
+    """Gym and VecEnv wrappers pay ``R(s')``; after an auto-reset, ``s'`` is the terminal observation."""
+    reward, plain = _reward(next_state=True), _reward()
+    env = LearnedRewardWrapper(gym.make("CartPole-v1"), reward)
+    env.reset(seed=0)
+    for _ in range(15):
+        next_obs, r, terminated, truncated, _ = env.step(0)
+        assert r == pytest.approx(float(plain(next_obs[None], np.array([0]))[0]), abs=1e-7)
+        if terminated or truncated:
+            env.reset()
+    venv = LearnedRewardVecEnvWrapper(make_vec_env("CartPole-v1", n_envs=2, seed=0), reward)
+    venv.reset()
+    ended = 0
+    for _ in range(40):  # always pushing left: the pole falls within ~10 steps, so resets happen
+        actions = np.zeros(2, dtype=np.int64)
+        obs, rewards, dones, infos = venv.step(actions)
+        landed = np.array([info["terminal_observation"] if d else o for o, d, info in zip(obs, dones, infos)])
+        np.testing.assert_allclose(rewards, plain(landed, actions), rtol=1e-6)
+        ended += int(dones.sum())
+    assert ended > 0
+
+
+def test_offline_relabelling_hands_next_states_to_a_next_state_reward() -> None:
+    from sb3_batchirl.base_class import relabel_rewards
+    from sb3_batchirl.data.bundled import load_demonstrations
+
+    demos = load_demonstrations("CartPole-v1", n_trajectories=2, seed=0)
+    flat = demos.flat()
+    got = relabel_rewards(demos, _reward(next_state=True), th.device("cpu")).numpy()
+    np.testing.assert_allclose(got, _reward()(flat["next_observations"], flat["actions"]), rtol=1e-6)

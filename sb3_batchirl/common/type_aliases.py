@@ -33,7 +33,9 @@ class RewardFn(Protocol):
     """A batched reward ``R(s, a)``: (B, *obs_shape) observations and (B,) actions -> (B,) rewards.
 
     :class:`~sb3_batchirl.rewards.LearnedReward` is one, and also takes imitation's four-argument call
-    ``(obs, acts, next_obs, dones)``.
+    ``(obs, acts, next_obs, dones)``. A reward whose ``next_state`` attribute is True scores where the action
+    leads: the wrappers and offline learners call it with the next observations
+    (:func:`~sb3_batchirl.rewards.transition_rewards`).
     """
 
     def __call__(self, observations: np.ndarray, actions: np.ndarray, /) -> np.ndarray: ...

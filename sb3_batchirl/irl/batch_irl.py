@@ -52,8 +52,8 @@ from sb3_batchirl.tril.tril import TRIL
 SelfBatchIRL = TypeVar("SelfBatchIRL", bound="BatchIRL")
 WEIGHT_METHODS = ("max_margin", "projection", "discriminator")
 # 2: contrast settings, reward_transform, pi_0 as a candidate (best_iteration may be 0); 3: the discriminator's own
-# reward basis (reward_features) and the transform's clip bounds
-BATCHIRL_FILE_VERSION = 3
+# reward basis (reward_features) and the transform's clip bounds; 4: a reward on that basis scores the next state
+BATCHIRL_FILE_VERSION = 4
 _ESTIMATOR_NAMES = {"dsfn": "DSFN", "lstd_mu": "LSTD-mu"}  # component names in NaN/inf errors
 
 
@@ -198,6 +198,7 @@ class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
         self.n_envs = 1 if self.env is None else self.n_envs
         self.run_state = BatchIRLRunState()
         self.reward_transform: dict[str, Any] | None = None
+        self._file_version = BATCHIRL_FILE_VERSION  # a loaded file's: it fixes what the reward scores
         self.contrast_rollouts: list[ctr.ContrastRollouts] = []  # the last learn()'s (not saved)
         self.checkpoint_path = checkpoint_path
         self._writer = ckpt.CheckpointWriter(None, seeded=True)
@@ -260,14 +261,35 @@ class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
         bounds = self.reward_transform.get("low"), self.reward_transform.get("high")
         clip = None if bounds[0] is None else (float(bounds[0]), float(bounds[1]))  # type: ignore[arg-type]
         return LearnedReward(
-            self._checked_feature_map(), self.weights, self.observation_space, self.device, shift, scale, clip
+            self._checked_feature_map(),
+            self.weights,
+            self.observation_space,
+            self.device,
+            shift,
+            scale,
+            clip,
+            self.reward_scores_next_state,
         )
 
     @property
     def learned_reward_raw(self) -> LearnedReward:
         """``R_w(s, a) = w . phi(s, a)`` exactly as the weight step found it (no clipping, standardisation or sign
         rule), with ``phi`` the reward's basis (:attr:`reward_features`)."""
-        return LearnedReward(self._checked_feature_map(), self.weights, self.observation_space, device=self.device)
+        return LearnedReward(
+            self._checked_feature_map(),
+            self.weights,
+            self.observation_space,
+            device=self.device,
+            next_state=self.reward_scores_next_state,
+        )
+
+    @property
+    def reward_scores_next_state(self) -> bool:
+        """Whether :attr:`learned_reward` pays a transition ``(s, a, s')`` for the state it leads to, ``w . phi(s')``:
+        so with the discriminator's own state basis, which is fitted to the states actions lead to. The env
+        wrappers and the offline learners pass ``s'`` (:func:`~sb3_batchirl.rewards.transition_rewards`); called
+        with ``(obs, actions)`` alone, the reward scores ``obs`` itself. Files before version 4 score ``s``."""
+        return self.run_state.reward_features is not None and self._file_version >= 4
 
     def _checked_feature_map(self) -> StateActionFeatures:
         """The reward's basis (:attr:`reward_features`), once there is one."""
@@ -428,7 +450,9 @@ class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
         assert self.feature_map is not None and solver is not None  # set by _run before the first iteration
         basis = self.reward_features
         assert basis is not None
-        reward = LearnedReward(basis, solution.w, self.observation_space, device=self.device)
+        reward = LearnedReward(
+            basis, solution.w, self.observation_space, device=self.device, next_state=self.reward_scores_next_state
+        )
         solver.reward_fn = reward  # Step 3: solve the MDP for R = w . phi, warm-started from pi_{i-1}
         with ckpt.guard(i, "OfflineDDQN", self._writer):
             first = solver.num_timesteps
@@ -646,3 +670,4 @@ class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
                 self.contrast, self.contrast_kwargs = None, {}
             super()._restore_state(header, tensors, path)
             restore_model_file(self, header, tensors, str(path))
+            self._file_version = version

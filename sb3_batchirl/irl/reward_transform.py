@@ -25,7 +25,7 @@ import numpy as np
 from sb3_batchirl.common.chunks import even_slices
 from sb3_batchirl.common.policies import CHUNK_ROWS
 from sb3_batchirl.data.buffer import DemonstrationBuffer
-from sb3_batchirl.rewards import LearnedReward
+from sb3_batchirl.rewards import LearnedReward, transition_rewards
 
 __all__ = ["demonstrations_end_by_termination", "fit_reward_transform", "goal_states", "parse_reward_transform"]
 
@@ -42,7 +42,7 @@ def goal_states(demos: DemonstrationBuffer) -> np.ndarray:
 
 def fit_reward_transform(raw: LearnedReward, demos: DemonstrationBuffer) -> dict[str, Any]:
     """``{"shift", "scale", "sign", "low", "high"}`` for ``raw`` (the untransformed ``w . phi``) from the
-    demonstrations' steps and the goal states they end in.
+    demonstrations' steps (their next states, for a reward that scores them) and the goal states they end in.
 
     :param raw: the reward with ``shift=0, scale=1``
     :param demos: the demonstrations (BatchIRL's training split)
@@ -50,10 +50,11 @@ def fit_reward_transform(raw: LearnedReward, demos: DemonstrationBuffer) -> dict
         ``low`` and ``high`` the clip bounds of the raw reward
     """
     flat = demos.flat()
-    obs, actions = flat["observations"], flat["actions"]
+    obs, actions, landed = flat["observations"], flat["actions"], flat["next_observations"]
     # A chunk at a time: one pass would hold phi(s, a) of every transition (1.8 GB in float32 on 7e6); 64-aligned
     # chunks give the values one pass gives (common.chunks)
-    values = np.concatenate([raw(obs[r], actions[r]) for r in even_slices(len(actions), CHUNK_ROWS)])
+    chunks = even_slices(len(actions), CHUNK_ROWS)
+    values = np.concatenate([transition_rewards(raw, obs[r], actions[r], landed[r]) for r in chunks])
     values = values.astype(np.float64)
     goals = goal_states(demos)
     if len(goals):  # the goal states the demonstrations end in count as demonstration states (absorbing ones)

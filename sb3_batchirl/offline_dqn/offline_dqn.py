@@ -68,7 +68,8 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
         (converted) or a path to a saved buffer. Sets the spaces. May be None when loading or with an env
     :param env: optional env, never stepped (kept for SB3/zoo compatibility); its spaces must match the buffer's
     :param reward_fn: ``(raw observations (N, *obs_shape), actions (N,)) -> rewards (N,)`` in numpy, applied to
-        every transition once at the start of each ``learn``; None uses the buffer's rewards
+        every transition once at the start of each ``learn`` (a reward with ``next_state = True`` also gets the
+        next observations); None uses the buffer's rewards
     :param learning_rate: Adam learning rate (paper Table 2: 3e-4), or a schedule of the remaining progress
     :param batch_size: minibatch size (Table 2: 64)
     :param gamma: discount factor
