@@ -33,7 +33,7 @@ from sb3_batchirl import BatchIRL, LearnedReward
 from sb3_batchirl.data.bundled import load_demonstrations
 from sb3_batchirl.data.experts import load_expert
 from sb3_batchirl.irl import contrast as ctr
-from sb3_batchirl.irl.reward_transform import fit_reward_transform
+from sb3_batchirl.irl.reward_transform import fit_reward_transform, transformed_reward
 from sb3_batchirl.rewards import transition_rewards
 
 RESULTS = Path(__file__).resolve().parent / "results" / "reward_ranking"
@@ -105,11 +105,7 @@ def default_reward_of(model: BatchIRL) -> LearnedReward:
         model.gamma,
     )
     raw = LearnedReward(basis, w, model.observation_space, next_state=True)  # the quadratic basis: BatchIRL's
-    t = fit_reward_transform(raw, train)
-    clip = (t["low"], t["high"])
-    return LearnedReward(
-        basis, w, model.observation_space, shift=t["shift"], scale=t["scale"], clip=clip, next_state=True
-    )
+    return transformed_reward(raw, fit_reward_transform(raw, train))
 
 
 def _row(

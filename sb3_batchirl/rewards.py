@@ -43,16 +43,28 @@ def transition_rewards(
     return np.asarray(reward_fn(observations, actions))
 
 
+TAILS = ("clip", "soft")
+
+
 class LearnedReward:
-    """``R(s, a) = (clip(w . phi(s, a), low, high) - shift) / scale`` with a fixed feature map (the IRL output).
+    """``R(s, a) = (clip(w . phi(s, a), low, high) - shift) / scale`` with a fixed feature map (the IRL output),
+    or with ``tail="soft"`` ``R = 1 / (1 + sqrt(d)) - shift`` where ``d = (high - min(w . phi, high)) / scale``.
+
+    The soft tail is bounded like the clipped one (in ``(-shift, 1 - shift]``, never above its value at ``high``)
+    but never flat: below ``high`` the reward falls as one over the square root of how far ``w . phi`` lies
+    below it, so far from the data it still points back to them. On the data (``d <= 1``) it spans ``[0.5, 1]``
+    before the shift.
 
     :param feature_map: ``phi(s, a)``
     :param weights: (d,) reward weights ``w``
     :param observation_space: the space observations come from (for preprocessing)
     :param device: where ``phi`` is computed
-    :param shift: subtracted from ``w . phi`` (0: the raw reward)
-    :param scale: then divides it (> 0, so the ranking of any two policies is that of the raw reward)
-    :param clip: ``(low, high)`` bounds of ``w . phi``, applied first (None: unbounded)
+    :param shift: subtracted from ``w . phi`` (0: the raw reward); with the soft tail, from ``1 / (1 + sqrt(d))``
+    :param scale: then divides it (> 0, so the ranking of any two policies is that of the raw reward); with the
+        soft tail, the unit of ``d``
+    :param clip: ``(low, high)`` bounds of ``w . phi``, applied first (None: unbounded); the soft tail needs it
+        and uses ``high`` only
+    :param tail: ``"clip"`` or ``"soft"``, the two formulas above
     :param next_state: score a transition by the state it leads to: with ``next_observations`` given, ``phi`` is
         computed on them (``phi`` should then be a state basis, whose action part carries no weight). Called with
         ``(obs, actions)`` alone, such a reward scores ``obs`` itself. An action's effect then shows in the
@@ -70,6 +82,7 @@ class LearnedReward:
         scale: float = 1.0,
         clip: tuple[float, float] | None = None,
         next_state: bool = False,
+        tail: str = "clip",
     ) -> None:
         w = np.asarray(weights, dtype=np.float64)
         if w.shape != (feature_map.dim,) or not np.all(np.isfinite(w)):
@@ -78,6 +91,9 @@ class LearnedReward:
             raise ValueError(f"shift must be finite and scale finite and > 0, got {shift}, {scale}")
         if clip is not None and not (len(clip) == 2 and np.all(np.isfinite(clip)) and clip[0] <= clip[1]):
             raise ValueError(f"clip must be finite (low, high) with low <= high, got {clip!r}")
+        if tail not in TAILS or (tail == "soft" and clip is None):
+            raise ValueError(f"tail must be one of {TAILS} (and 'soft' needs clip=(low, high)), got {tail!r}")
+        self.tail = tail
         self.shift, self.scale = float(shift), float(scale)
         self.clip = None if clip is None else (float(clip[0]), float(clip[1]))
         self.feature_map = feature_map
@@ -137,6 +153,10 @@ class LearnedReward:
         return self._transform(raw)
 
     def _transform(self, values: np.ndarray) -> np.ndarray:
+        if self.tail == "soft":
+            assert self.clip is not None  # checked at construction
+            below = (self.clip[1] - np.minimum(values, self.clip[1])) / self.scale
+            return (1.0 / (1.0 + np.sqrt(below)) - self.shift).astype(np.float32)
         if self.clip is not None:
             values = np.clip(values, *self.clip)
         return ((values - self.shift) / self.scale).astype(np.float32)

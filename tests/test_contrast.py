@@ -311,17 +311,20 @@ def test_learned_reward_is_standardised_with_the_datas_sign(mountaincar: BatchIR
     steps = flat["observations"], flat["actions"], flat["next_observations"]  # a step is paid for where it leads
     reward = mountaincar.learned_reward(*steps).astype(np.float64)
     raw = mountaincar.learned_reward_raw(*steps).astype(np.float64)
-    # MountainCar's demonstrations end at the goal: a cost, <= 0 on every demonstration step and goal state (the
-    # best of them at 0), scaled by the range of the steps and goals together (spanning [-1, 0]).
+    # MountainCar's demonstrations end at the goal: a cost, the best of the steps and goal states at 0 and the worst
+    # of them at 1 / (1 + 1) - 1 = -0.5 (the range of the steps and goals together is the soft tail's unit).
     goals = flat["next_observations"][mountaincar.run_state.train.traj_ends - 1]
     goal_raw = mountaincar.learned_reward_raw.all_actions(goals).reshape(-1).astype(np.float64)
     everything = np.concatenate([raw, goal_raw])
-    assert mountaincar.reward_transform["sign"] == "cost"
+    transform = mountaincar.reward_transform
+    assert transform["sign"] == "cost" and transform["tail"] == "soft"
     best = max(reward.max(), mountaincar.learned_reward.all_actions(goals).max())
     assert best == pytest.approx(0.0, abs=1e-5) and reward.max() <= 1e-6
     span = everything.max() - everything.min()
-    np.testing.assert_allclose(reward, (raw - everything.max()) / span, rtol=1e-4, atol=1e-4)
-    assert reward.min() >= -1.0 - 1e-5
+    assert transform["high"] == pytest.approx(everything.max(), abs=1e-5)
+    assert transform["scale"] == pytest.approx(span, rel=1e-4)
+    np.testing.assert_allclose(reward, 1.0 / (1.0 + np.sqrt((everything.max() - raw) / span)) - 1.0, atol=1e-4)
+    assert min(reward.min(), mountaincar.learned_reward.all_actions(goals).min()) == pytest.approx(-0.5, abs=1e-4)
     assert {r.name for r in mountaincar.contrast_rollouts} == set(ctr.DEFAULT_CONTRAST)
 
 
@@ -331,16 +334,14 @@ def test_the_reward_keeps_to_the_datas_range_off_the_data(mountaincar: BatchIRL)
     far = np.array([[-1.2, 0.07], [0.6, -0.07], [-0.5, 0.0]], dtype=np.float32) * np.array([[1.0, 1.0]])
     far = np.concatenate([far, far * 3.0]).astype(np.float32)  # outside the observation space too
     acts = np.zeros(len(far), dtype=np.int64)
-    lowest = (transform["low"] - transform["shift"]) / transform["scale"]
     reward = mountaincar.learned_reward(far, acts)
-    assert reward.max() <= 1e-6 and reward.min() >= lowest - 1e-5  # a cost: never above 0, never below the worst
-    raw = mountaincar.learned_reward_raw(far, acts)
-    np.testing.assert_allclose(
-        reward,
-        (np.clip(raw, transform["low"], transform["high"]) - transform["shift"]) / transform["scale"],
-        rtol=1e-5,
-        atol=1e-5,
-    )
+    assert reward.max() <= 1e-6 and reward.min() > -1.0  # a cost: never above 0 (the data's best), never -1
+    raw = mountaincar.learned_reward_raw(far, acts).astype(np.float64)
+    below = (transform["high"] - np.minimum(raw, transform["high"])) / transform["scale"]
+    np.testing.assert_allclose(reward, 1.0 / (1.0 + np.sqrt(below)) - 1.0, rtol=1e-5, atol=1e-5)
+    # Farther from the data is worse, but never flat: the reward still tells two far states apart.
+    order = np.argsort(raw)
+    assert np.all(np.diff(reward[order]) >= -1e-6) and len(set(np.round(reward, 6))) > 1
 
 
 def test_the_shipped_policy_is_never_below_pi0_by_validation(mountaincar: BatchIRL) -> None:
@@ -391,14 +392,18 @@ def test_model_files_keep_the_reward_and_old_files_load(mountaincar: BatchIRL, t
                 archive.writestr(name, data)
     with pytest.raises(ValueError, match="no reward_features tensors"):
         BatchIRL.load(lost, device="cpu")
-    v3_header = {**header, "batchirl_version": 3}  # before version 4 the reward scored the state itself
+    # Before version 4 the reward scored the state itself, under the hard clip (no "tail" in the transform).
+    old_transform = {k: v for k, v in header["reward_transform"].items() if k != "tail"}
+    v3_header = {**header, "batchirl_version": 3, "reward_transform": old_transform}
     v3_path = tmp_path / "v3.zip"
     with zipfile.ZipFile(v3_path, "w") as archive:
         for name, data in {**members, "header.json": json.dumps(v3_header).encode()}.items():
             archive.writestr(name, data)
     v3 = BatchIRL.load(v3_path, device="cpu")
     assert not v3.reward_scores_next_state
-    np.testing.assert_array_equal(v3.learned_reward(obs, acts, landed), loaded.learned_reward(obs, acts))
+    t = old_transform
+    clipped = (np.clip(loaded.learned_reward_raw(obs, acts), t["low"], t["high"]) - t["shift"]) / t["scale"]
+    np.testing.assert_allclose(v3.learned_reward(obs, acts, landed), clipped, rtol=1e-5, atol=1e-6)
     for version, expect in ((BATCHIRL_FILE_VERSION + 1, "newer"), (None, "old")):
         old = dict(header)
         if version is None:  # a file from before contrast: v1, no transform, the paper's loop

@@ -136,3 +136,34 @@ def test_offline_relabelling_hands_next_states_to_a_next_state_reward() -> None:
     flat = demos.flat()
     got = relabel_rewards(demos, _reward(next_state=True), th.device("cpu")).numpy()
     np.testing.assert_allclose(got, _reward()(flat["next_observations"], flat["actions"]), rtol=1e-6)
+
+
+@pytest.mark.parametrize("shift", [0.0, 1.0])
+def test_the_soft_tail_is_bounded_by_the_datas_best_and_never_flat(shift: float) -> None:
+    """``1 / (1 + sqrt(d))`` with ``d = (high - min(v, high)) / scale``: exact values at known points."""
+    plain = _reward()
+    obs = np.random.default_rng(4).normal(size=(200, 4)).astype(np.float32) * 3
+    acts = np.zeros(200, dtype=np.int64)
+    raw = plain(obs, acts).astype(np.float64)
+    high, scale = float(np.median(raw)), 0.25
+    soft = LearnedReward(
+        plain.feature_map,
+        plain.weights,
+        plain.observation_space,
+        shift=shift,
+        scale=scale,
+        clip=(high - scale, high),
+        tail="soft",
+    )
+    got = soft(obs, acts).astype(np.float64)
+    expected = np.where(raw >= high, 1.0, 1.0 / (1.0 + np.sqrt(np.maximum(high - raw, 0) / scale))) - shift
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-6)
+    assert got.max() <= 1.0 - shift + 1e-6 and got.min() > -shift  # within one unit, never reaching its floor
+    below = raw < high - scale  # past the data's worst, the hard clip is flat; the soft tail keeps the order
+    assert len(set(np.round(got[below], 7))) == int(below.sum())
+    at_worst = high - scale  # one unit below the best: exactly 1/2
+    assert float(soft._transform(np.array([at_worst]))[0]) == pytest.approx(0.5 - shift, abs=1e-6)
+    with pytest.raises(ValueError, match="tail must be one of"):
+        LearnedReward(plain.feature_map, plain.weights, plain.observation_space, tail="soft")
+    with pytest.raises(ValueError, match="tail must be one of"):
+        LearnedReward(plain.feature_map, plain.weights, plain.observation_space, clip=(0, 1), tail="hard")

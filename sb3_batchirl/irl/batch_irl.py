@@ -42,7 +42,7 @@ from sb3_batchirl.irl.feature_expectations import expert_feature_expectations
 from sb3_batchirl.irl.max_margin import MarginSolution, max_margin_weights, projection_step
 from sb3_batchirl.irl.model_file import restore_model_file
 from sb3_batchirl.irl.records import IRLIteration, distance
-from sb3_batchirl.irl.reward_transform import fit_reward_transform
+from sb3_batchirl.irl.reward_transform import fit_reward_transform, transformed_reward
 from sb3_batchirl.irl.run_state import BatchIRLRunState, RunStateProperties
 from sb3_batchirl.offline_dqn.offline_dqn import OfflineDDQN
 from sb3_batchirl.offline_dqn.policies import DEFAULT_BCQ_THRESHOLD, OfflineQPolicy
@@ -240,36 +240,24 @@ class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
 
     @property
     def learned_reward(self) -> LearnedReward:
-        """The reward to train on: ``(clip(w . phi(s, a), low, high) - shift) / scale``, a batched numpy callable
-        ``(obs, actions)``, with ``phi`` the reward's basis (:attr:`reward_features`).
+        """The reward to train on, a batched numpy callable ``(obs, actions[, next_obs])``: ``w . phi`` with ``phi``
+        the reward's basis (:attr:`reward_features`), under the transform the data call for
+        (:attr:`reward_transform`, see :mod:`sb3_batchirl.irl.reward_transform`).
 
-        All four numbers come from ``w . phi`` on the training demonstrations and the goal states they end in
-        (:attr:`reward_transform`, see :mod:`sb3_batchirl.irl.reward_transform`). ``low`` and ``high`` are its
-        least and largest values there: off the data the reward is pessimistic, never above what the data show
-        (and never below). ``scale`` is ``high - low``, so the reward spans one unit on the data. ``shift``
-        follows the sign rule: when most demonstrations end by termination the reward is <= 0 on every
-        demonstration step (a cost, in [-1, 0]), otherwise >= 0 (the expert keeps going, [0, 1]). On the
-        demonstrations' range none of this changes which of two policies the reward prefers.
-        :attr:`learned_reward_raw` is the untransformed ``w . phi``. A model file from before the transform
-        (sb3_batchirl < 0.2) gives the raw reward, with a warning; one from before the clip (file version 2) is
-        not clipped.
+        With ``high`` the largest value of ``w . phi`` on the training demonstrations and the goal states they end
+        in, and ``scale`` its range there: ``R = 1 / (1 + sqrt(d))`` with ``d = (high - min(w . phi, high)) /
+        scale``, so that nothing off the data pays more than the best the data show, and the reward still slopes
+        back to the data from far away. The sign rule subtracts 1 when most demonstrations end by termination (a
+        cost, in (-1, 0]); otherwise the reward is a gain in (0, 1]. None of this changes which of two states the
+        reward prefers. :attr:`learned_reward_raw` is the untransformed ``w . phi``. Files before version 4 give
+        the clipped linear map ``(clip(w . phi, low, high) - shift) / scale``; one from before the clip (file
+        version 2) is not clipped; one from before the transform (sb3_batchirl < 0.2) gives the raw reward, with a
+        warning.
         """
         if self.reward_transform is None:
             warnings.warn("this BatchIRL model has no reward transform (an older file): the raw w . phi", stacklevel=2)
             return self.learned_reward_raw
-        shift, scale = self.reward_transform["shift"], self.reward_transform["scale"]
-        bounds = self.reward_transform.get("low"), self.reward_transform.get("high")
-        clip = None if bounds[0] is None else (float(bounds[0]), float(bounds[1]))  # type: ignore[arg-type]
-        return LearnedReward(
-            self._checked_feature_map(),
-            self.weights,
-            self.observation_space,
-            self.device,
-            shift,
-            scale,
-            clip,
-            self.reward_scores_next_state,
-        )
+        return transformed_reward(self.learned_reward_raw, self.reward_transform)
 
     @property
     def learned_reward_raw(self) -> LearnedReward:

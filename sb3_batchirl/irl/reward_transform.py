@@ -5,15 +5,20 @@ an offset. Neither changes which of two policies the reward prefers, but both ch
 episodes can end: a reward of one sign already says "keep going" (positive) or "finish" (negative). The sign is
 information the data hold, so it is taken from them:
 
-* **clip** (pessimism): bound the reward by its least and largest values on the demonstrations, so that no state
-  off the data pays more than the best the data show (nor less than the worst): an agent cannot find reward where
-  the demonstrations give no evidence of it;
-* **scale**: divide by the reward's range on the demonstrations, so that it spans exactly one unit there, [0, 1]
-  or [-1, 0] after the sign rule: the size of the classic tasks' own per-step rewards, which agents' default
-  hyperparameters are tuned to (a std-scaled reward sat some 10 units above 0 on CartPole, in Q-values of 1000);
+* **tail** (pessimism): no state off the data pays more than the best the data show, ``high``: an agent cannot find
+  reward where the demonstrations give no evidence of it. Below the data's range the reward falls softly, as
+  ``1 / (1 + sqrt(d))`` with ``d`` how far ``w . phi`` lies below ``high`` in units of its range on the data
+  (``tail="soft"``, the default). The former hard clip at the data's least value (``tail="clip"``) left the reward
+  flat everywhere off the data: an agent that started there saw no slope back. Measured on fixed-horizon
+  CartPole (100 demonstrations, seed 2), where the expert's pole stays within about 0.03 rad: fresh PPO scored
+  0.04 on the clipped reward and 1.00 on the soft one;
+* **scale**: measure ``w . phi`` in units of its range on the demonstrations, so that the reward lies in one unit,
+  (0, 1] or (-1, 0] after the sign rule (the data themselves fill [0.5, 1] or [-0.5, 0]): the size of the classic
+  tasks' own per-step rewards, which agents' default hyperparameters are tuned to (a std-scaled reward sat some 10
+  units above 0 on CartPole, in Q-values of 1000);
 * **sign rule**: when most demonstrations end by termination (the expert reached its goal), shift so that the
-  reward is <= 0 on every demonstration step (a cost: ending sooner pays); when most are cut by a time limit (the
-  expert kept going), shift so that it is >= 0 there (surviving pays).
+  reward is <= 0 everywhere (a cost: ending sooner pays); when most are cut by a time limit (the expert kept
+  going), so that it is >= 0 everywhere (surviving pays).
 """
 
 from __future__ import annotations
@@ -27,7 +32,13 @@ from sb3_batchirl.common.policies import CHUNK_ROWS
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.rewards import LearnedReward, transition_rewards
 
-__all__ = ["demonstrations_end_by_termination", "fit_reward_transform", "goal_states", "parse_reward_transform"]
+__all__ = [
+    "demonstrations_end_by_termination",
+    "fit_reward_transform",
+    "goal_states",
+    "parse_reward_transform",
+    "transformed_reward",
+]
 
 
 def demonstrations_end_by_termination(demos: DemonstrationBuffer) -> bool:
@@ -41,13 +52,14 @@ def goal_states(demos: DemonstrationBuffer) -> np.ndarray:
 
 
 def fit_reward_transform(raw: LearnedReward, demos: DemonstrationBuffer) -> dict[str, Any]:
-    """``{"shift", "scale", "sign", "low", "high"}`` for ``raw`` (the untransformed ``w . phi``) from the
+    """``{"shift", "scale", "sign", "low", "high", "tail"}`` for ``raw`` (the untransformed ``w . phi``) from the
     demonstrations' steps (their next states, for a reward that scores them) and the goal states they end in.
 
     :param raw: the reward with ``shift=0, scale=1``
     :param demos: the demonstrations (BatchIRL's training split)
-    :return: JSON-able transform: ``sign`` is ``"cost"`` (<= 0 on the data) or ``"gain"`` (>= 0 on the data),
-        ``low`` and ``high`` the clip bounds of the raw reward
+    :return: JSON-able transform: ``sign`` is ``"cost"`` (<= 0) or ``"gain"`` (>= 0), ``low`` and ``high`` the raw
+        reward's range on the data, ``shift`` and ``scale`` the clipped tail's linear map (``scale`` is also the
+        soft tail's unit), ``tail`` ``"soft"``
     """
     flat = demos.flat()
     obs, actions, landed = flat["observations"], flat["actions"], flat["next_observations"]
@@ -63,7 +75,34 @@ def fit_reward_transform(raw: LearnedReward, demos: DemonstrationBuffer) -> dict
     cost = demonstrations_end_by_termination(demos)
     shift = float(values.max() if cost else values.min())
     low, high = float(values.min()), float(values.max())
-    return {"shift": shift, "scale": scale, "sign": "cost" if cost else "gain", "low": low, "high": high}
+    return {
+        "shift": shift,
+        "scale": scale,
+        "sign": "cost" if cost else "gain",
+        "low": low,
+        "high": high,
+        "tail": "soft",
+    }
+
+
+def transformed_reward(raw: LearnedReward, transform: dict[str, Any]) -> LearnedReward:
+    """``raw`` (the untransformed ``w . phi``) under a transform of :func:`fit_reward_transform` or a file: the
+    soft tail, or (a transform without ``tail``, from file version 3 and before) the clipped one; a file from
+    before the clip (version 2) is neither clipped nor bounded."""
+    clip = None if transform.get("low") is None else (float(transform["low"]), float(transform["high"]))
+    soft = transform.get("tail", "clip") == "soft"
+    shift = (1.0 if transform["sign"] == "cost" else 0.0) if soft else transform["shift"]
+    return LearnedReward(
+        raw.feature_map,
+        raw.weights,
+        raw.observation_space,
+        raw.device,
+        shift,
+        transform["scale"],
+        clip,
+        raw.next_state,
+        "soft" if soft else "clip",
+    )
 
 
 def parse_reward_transform(value: Any) -> dict[str, Any] | None:
@@ -75,7 +114,7 @@ def parse_reward_transform(value: Any) -> dict[str, Any] | None:
     if value is None:
         return None
     keys = {"shift", "scale", "sign"}
-    ok = isinstance(value, dict) and set(value) in (keys, keys | {"low", "high"})
+    ok = isinstance(value, dict) and set(value) in (keys, keys | {"low", "high"}, keys | {"low", "high", "tail"})
     names = [k for k in ("shift", "scale", "low", "high") if ok and k in value]
     numbers = ok and all(
         isinstance(value[k], int | float) and not isinstance(value[k], bool) and np.isfinite(value[k]) for k in names
@@ -87,4 +126,6 @@ def parse_reward_transform(value: Any) -> dict[str, Any] | None:
         )
     if value["sign"] not in ("cost", "gain"):
         raise ValueError(f"reward_transform's sign must be 'cost' or 'gain', got {value['sign']!r}")
+    if value.get("tail", "clip") not in ("clip", "soft"):
+        raise ValueError(f"reward_transform's tail must be 'clip' or 'soft', got {value['tail']!r}")
     return dict(value)
