@@ -77,8 +77,10 @@ def test_learned_reward_and_wrapper(model: BatchIRL) -> None:
     reward = model.learned_reward
     env = LearnedRewardWrapper(gym.make("MountainCar-v0"), reward)
     obs, _ = env.reset(seed=0)
-    _, r, _, _, info = env.step(2)
-    assert r == pytest.approx(float(reward(obs[None], np.array([2]))[0]))
+    landed, r, _, _, info = env.step(2)
+    # The default reward pays a step for where it leads (the discriminator scores next states).
+    assert model.reward_scores_next_state
+    assert r == pytest.approx(float(reward(obs[None], np.array([2]), landed[None])[0]))
     assert info["original_reward"] == -1.0
 
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 import copy
 import os
 import time
-import warnings
 from collections.abc import Sequence
 from typing import Any, ClassVar, TypeVar
 
@@ -40,10 +39,11 @@ from sb3_batchirl.irl import contrast as ctr
 from sb3_batchirl.irl.estimators import ESTIMATORS, FEATURES, make_estimator, make_feature_map, resolve_demonstrations
 from sb3_batchirl.irl.feature_expectations import expert_feature_expectations
 from sb3_batchirl.irl.max_margin import MarginSolution, max_margin_weights, projection_step
-from sb3_batchirl.irl.model_file import restore_model_file
+from sb3_batchirl.irl.model_file import BATCHIRL_FILE_VERSION, model_file_header, model_file_tensors, restore_model_file
 from sb3_batchirl.irl.records import IRLIteration, distance
-from sb3_batchirl.irl.reward_transform import fit_reward_transform, transformed_reward
-from sb3_batchirl.irl.run_state import BatchIRLRunState, RunStateProperties
+from sb3_batchirl.irl.reward_properties import LearnedRewardProperties
+from sb3_batchirl.irl.reward_transform import fit_reward_transform
+from sb3_batchirl.irl.run_state import BatchIRLRunState
 from sb3_batchirl.offline_dqn.offline_dqn import OfflineDDQN
 from sb3_batchirl.offline_dqn.policies import DEFAULT_BCQ_THRESHOLD, OfflineQPolicy
 from sb3_batchirl.rewards import LearnedReward
@@ -51,9 +51,6 @@ from sb3_batchirl.tril.tril import TRIL
 
 SelfBatchIRL = TypeVar("SelfBatchIRL", bound="BatchIRL")
 WEIGHT_METHODS = ("max_margin", "projection", "discriminator")
-# 2: contrast settings, reward_transform, pi_0 as a candidate (best_iteration may be 0); 3: the discriminator's own
-# reward basis (reward_features) and the transform's clip bounds; 4: a reward on that basis scores the next state
-BATCHIRL_FILE_VERSION = 4
 _ESTIMATOR_NAMES = {"dsfn": "DSFN", "lstd_mu": "LSTD-mu"}  # component names in NaN/inf errors
 
 
@@ -77,7 +74,7 @@ def _check_choices_and_tolerances(
             raise ValueError(f"{name} must be >= 0, got {value}")
 
 
-class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
+class BatchIRL(LearnedRewardProperties, OfflineLearnMixin, BaseAlgorithm):
     """Truly batch apprenticeship learning: a reward ``R_w = w . phi(s, a)`` and its policy, from demonstrations only.
 
     Paper: Lee, Srinivasan & Doshi-Velez, "Truly Batch Apprenticeship Learning with Deep Successor Features",
@@ -221,70 +218,6 @@ class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
         except (RuntimeError, ValueError) as err:  # the policy's (or torch's) refusal of, e.g., a bad layer width
             raise ValueError(f"policy_kwargs {self.policy_kwargs} do not build a policy: {err}") from err
         self.policy = policy.to(self.device)  # type: ignore[assignment]
-
-    @property
-    def reward_iteration(self) -> int:
-        """The IRL iteration whose ``w`` is the reward: the best by validation accuracy among ``i >= 1`` (the
-        shipped policy, ``best_iteration``, may be TRIL's ``pi_0``, which has no reward of its own)."""
-        candidates = [row for row in self.history if row.iteration >= 1 and row.weights is not None]
-        if self.best_iteration is None or not candidates:
-            raise RuntimeError("BatchIRL has not learned a reward yet: call learn() first")
-        return max(candidates, key=lambda row: (row.val_accuracy, -row.iteration)).iteration
-
-    @property
-    def weights(self) -> np.ndarray:
-        """Reward weights ``w`` (unit norm) of :attr:`reward_iteration`."""
-        row = self.history[self.reward_iteration]
-        assert row.weights is not None
-        return np.asarray(row.weights)
-
-    @property
-    def learned_reward(self) -> LearnedReward:
-        """The reward to train on, a batched numpy callable ``(obs, actions[, next_obs])``: ``w . phi`` with ``phi``
-        the reward's basis (:attr:`reward_features`), under the transform the data call for
-        (:attr:`reward_transform`, see :mod:`sb3_batchirl.irl.reward_transform`).
-
-        With ``high`` the largest value of ``w . phi`` on the training demonstrations and the goal states they end
-        in, and ``scale`` its range there: ``R = 1 / (1 + sqrt(d))`` with ``d = (high - min(w . phi, high)) /
-        scale``, so that nothing off the data pays more than the best the data show, and the reward still slopes
-        back to the data from far away. The sign rule subtracts 1 when most demonstrations end by termination (a
-        cost, in (-1, 0]); otherwise the reward is a gain in (0, 1]. None of this changes which of two states the
-        reward prefers. :attr:`learned_reward_raw` is the untransformed ``w . phi``. Files before version 4 give
-        the clipped linear map ``(clip(w . phi, low, high) - shift) / scale``; one from before the clip (file
-        version 2) is not clipped; one from before the transform (sb3_batchirl < 0.2) gives the raw reward, with a
-        warning.
-        """
-        if self.reward_transform is None:
-            warnings.warn("this BatchIRL model has no reward transform (an older file): the raw w . phi", stacklevel=2)
-            return self.learned_reward_raw
-        return transformed_reward(self.learned_reward_raw, self.reward_transform)
-
-    @property
-    def learned_reward_raw(self) -> LearnedReward:
-        """``R_w(s, a) = w . phi(s, a)`` exactly as the weight step found it (no clipping, standardisation or sign
-        rule), with ``phi`` the reward's basis (:attr:`reward_features`)."""
-        return LearnedReward(
-            self._checked_feature_map(),
-            self.weights,
-            self.observation_space,
-            device=self.device,
-            next_state=self.reward_scores_next_state,
-        )
-
-    @property
-    def reward_scores_next_state(self) -> bool:
-        """Whether :attr:`learned_reward` pays a transition ``(s, a, s')`` for the state it leads to, ``w . phi(s')``:
-        so with the discriminator's own state basis, which is fitted to the states actions lead to. The env
-        wrappers and the offline learners pass ``s'`` (:func:`~sb3_batchirl.rewards.transition_rewards`); called
-        with ``(obs, actions)`` alone, the reward scores ``obs`` itself. Files before version 4 score ``s``."""
-        return self.run_state.reward_features is not None and self._file_version >= 4
-
-    def _checked_feature_map(self) -> StateActionFeatures:
-        """The reward's basis (:attr:`reward_features`), once there is one."""
-        basis = self.reward_features
-        if basis is None:
-            raise RuntimeError("BatchIRL has no feature map yet: call learn() first")
-        return basis
 
     def predict(
         self,
@@ -622,30 +555,12 @@ class BatchIRL(RunStateProperties, OfflineLearnMixin, BaseAlgorithm):
         return hyper
 
     def _extra_header(self) -> dict[str, Any]:
-        tril_header = None if self.tril is None else self.tril.archive_parts()[0]
-        own = self.run_state.reward_features
-        return {
-            "history": [row.to_dict() for row in self.history],
-            "best_iteration": self.best_iteration,
-            "mu_expert": None if self.mu_expert is None else self.mu_expert.tolist(),
-            "tril": tril_header,
-            "feature_map": None if self.feature_map is None else self.feature_map.config(),
-            "reward_features": None if own is None else own.config(),
-            "env_id": None if self.buffer is None else self.buffer.env_id,
-            "batchirl_version": BATCHIRL_FILE_VERSION,
-            "reward_transform": self.reward_transform,
-        }
+        return model_file_header(
+            self.run_state, None if self.buffer is None else self.buffer.env_id, self.reward_transform
+        )
 
     def _extra_tensor_state(self) -> dict[str, Any]:
-        tensors: dict[str, Any] = {f"iterate_{i + 1}": state for i, state in enumerate(self.iterate_states)}
-        if self.tril is not None:
-            tensors["tril"] = self.tril.archive_parts()[1]
-        if self.feature_map is not None:
-            tensors["feature_map"] = {k: v.detach().cpu() for k, v in self.feature_map.state_dict().items()}
-        if self.run_state.reward_features is not None:
-            state = self.run_state.reward_features.state_dict()
-            tensors["reward_features"] = {k: v.detach().cpu() for k, v in state.items()}
-        return tensors
+        return model_file_tensors(self.run_state)
 
     def _restore_state(self, header: dict[str, Any], tensors: dict[str, Any], path: Any) -> None:
         with ckpt.bad_file_errors(str(path), "inconsistent BatchIRL file"):  # crafted JSON: a bad file, not a crash

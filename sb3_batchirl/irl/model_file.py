@@ -19,12 +19,47 @@ from sb3_batchirl.features import RFF_GAMMAS, STATE_FEATURES, StateActionFeature
 from sb3_batchirl.irl.checkpoint import _is_int, parse_history
 from sb3_batchirl.irl.records import IRLIteration
 from sb3_batchirl.irl.reward_transform import parse_reward_transform
+from sb3_batchirl.irl.run_state import BatchIRLRunState
 from sb3_batchirl.tril.tril import TRIL
 
 if TYPE_CHECKING:
     from sb3_batchirl.irl.batch_irl import BatchIRL
 
-__all__ = ["restore_model_file"]
+__all__ = ["BATCHIRL_FILE_VERSION", "model_file_header", "model_file_tensors", "restore_model_file"]
+
+# Format versions. 2: contrast settings, reward_transform, pi_0 as a candidate (best_iteration may be 0); 3: the
+# discriminator's own reward basis (reward_features) and the transform's clip bounds; 4: a reward on that basis scores
+# the next state, and the transform names its tail ("soft")
+BATCHIRL_FILE_VERSION = 4
+
+
+def model_file_header(
+    run: BatchIRLRunState, env_id: str | None, reward_transform: dict[str, Any] | None
+) -> dict[str, Any]:
+    """The JSON that ``BatchIRL.save`` adds to the offline base class's header."""
+    own = run.reward_features
+    return {
+        "history": [row.to_dict() for row in run.history],
+        "best_iteration": run.best_iteration,
+        "mu_expert": None if run.mu_expert is None else run.mu_expert.tolist(),
+        "tril": None if run.tril is None else run.tril.archive_parts()[0],
+        "feature_map": None if run.feature_map is None else run.feature_map.config(),
+        "reward_features": None if own is None else own.config(),
+        "env_id": env_id,
+        "batchirl_version": BATCHIRL_FILE_VERSION,
+        "reward_transform": reward_transform,
+    }
+
+
+def model_file_tensors(run: BatchIRLRunState) -> dict[str, Any]:
+    """The tensors that ``BatchIRL.save`` adds: every iterate's policy, TRIL, the feature map, the reward basis."""
+    tensors: dict[str, Any] = {f"iterate_{i + 1}": state for i, state in enumerate(run.iterate_states)}
+    if run.tril is not None:
+        tensors["tril"] = run.tril.archive_parts()[1]
+    for name, module in (("feature_map", run.feature_map), ("reward_features", run.reward_features)):
+        if module is not None:
+            tensors[name] = {k: v.detach().cpu() for k, v in module.state_dict().items()}
+    return tensors
 
 
 def restore_model_file(model: BatchIRL, header: dict[str, Any], tensors: dict[str, Any], source: str) -> None:

@@ -1,0 +1,92 @@
+"""What a :class:`~sb3_batchirl.irl.batch_irl.BatchIRL` model hands out as its reward: the chosen iteration's ``w``,
+``R_w = w . phi`` raw and under the transform the data call for (:mod:`sb3_batchirl.irl.reward_transform`)."""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+
+from sb3_batchirl.features import StateActionFeatures
+from sb3_batchirl.irl.reward_transform import transformed_reward
+from sb3_batchirl.irl.run_state import RunStateProperties
+from sb3_batchirl.rewards import LearnedReward
+
+__all__ = ["LearnedRewardProperties"]
+
+
+class LearnedRewardProperties(RunStateProperties):
+    """The reward properties of :class:`~sb3_batchirl.irl.batch_irl.BatchIRL` (a mixin: it reads the model's run
+    state, reward transform, spaces and device)."""
+
+    reward_transform: dict[str, Any] | None
+    observation_space: spaces.Space
+    device: th.device
+    _file_version: int
+
+    @property
+    def reward_iteration(self) -> int:
+        """The IRL iteration whose ``w`` is the reward: the best by validation accuracy among ``i >= 1`` (the
+        shipped policy, ``best_iteration``, may be TRIL's ``pi_0``, which has no reward of its own)."""
+        candidates = [row for row in self.history if row.iteration >= 1 and row.weights is not None]
+        if self.best_iteration is None or not candidates:
+            raise RuntimeError("BatchIRL has not learned a reward yet: call learn() first")
+        return max(candidates, key=lambda row: (row.val_accuracy, -row.iteration)).iteration
+
+    @property
+    def weights(self) -> np.ndarray:
+        """Reward weights ``w`` (unit norm) of :attr:`reward_iteration`."""
+        row = self.history[self.reward_iteration]
+        assert row.weights is not None
+        return np.asarray(row.weights)
+
+    @property
+    def learned_reward(self) -> LearnedReward:
+        """The reward to train on, a batched numpy callable ``(obs, actions[, next_obs])``: ``w . phi`` with ``phi``
+        the reward's basis (:attr:`reward_features`), under the transform the data call for
+        (:attr:`reward_transform`, see :mod:`sb3_batchirl.irl.reward_transform`).
+
+        With ``high`` the largest value of ``w . phi`` on the training demonstrations and the goal states they end
+        in, and ``scale`` its range there: ``R = 1 / (1 + sqrt(d))`` with ``d = (high - min(w . phi, high)) /
+        scale``, so that nothing off the data pays more than the best the data show, and the reward still slopes
+        back to the data from far away. The sign rule subtracts 1 when most demonstrations end by termination (a
+        cost, in (-1, 0]); otherwise the reward is a gain in (0, 1]. None of this changes which of two states the
+        reward prefers. :attr:`learned_reward_raw` is the untransformed ``w . phi``. Files before version 4 give
+        the clipped linear map ``(clip(w . phi, low, high) - shift) / scale``; one from before the clip (file
+        version 2) is not clipped; one from before the transform (sb3_batchirl < 0.2) gives the raw reward, with a
+        warning.
+        """
+        if self.reward_transform is None:
+            warnings.warn("this BatchIRL model has no reward transform (an older file): the raw w . phi", stacklevel=2)
+            return self.learned_reward_raw
+        return transformed_reward(self.learned_reward_raw, self.reward_transform)
+
+    @property
+    def learned_reward_raw(self) -> LearnedReward:
+        """``R_w(s, a) = w . phi(s, a)`` exactly as the weight step found it (no clipping, standardisation or sign
+        rule), with ``phi`` the reward's basis (:attr:`reward_features`)."""
+        return LearnedReward(
+            self._checked_feature_map(),
+            self.weights,
+            self.observation_space,
+            device=self.device,
+            next_state=self.reward_scores_next_state,
+        )
+
+    @property
+    def reward_scores_next_state(self) -> bool:
+        """Whether :attr:`learned_reward` pays a transition ``(s, a, s')`` for the state it leads to, ``w . phi(s')``:
+        so with the discriminator's own state basis, which is fitted to the states actions lead to. The env
+        wrappers and the offline learners pass ``s'`` (:func:`~sb3_batchirl.rewards.transition_rewards`); called
+        with ``(obs, actions)`` alone, the reward scores ``obs`` itself. Files before version 4 score ``s``."""
+        return self.run_state.reward_features is not None and self._file_version >= 4
+
+    def _checked_feature_map(self) -> StateActionFeatures:
+        """The reward's basis (:attr:`reward_features`), once there is one."""
+        basis = self.reward_features
+        if basis is None:
+            raise RuntimeError("BatchIRL has no feature map yet: call learn() first")
+        return basis
