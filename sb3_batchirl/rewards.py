@@ -44,26 +44,30 @@ def transition_rewards(
 
 
 TAILS = ("clip", "soft")
+#: The share of the reward's unit that the soft tail takes below the data's range.
+TAIL_SHARE = 0.1
 
 
 class LearnedReward:
     """``R(s, a) = (clip(w . phi(s, a), low, high) - shift) / scale`` with a fixed feature map (the IRL output),
-    or with ``tail="soft"`` ``R = 1 / (1 + sqrt(d)) - shift`` where ``d = (high - min(w . phi, high)) / scale``.
+    or with ``tail="soft"``, for ``u = (min(w . phi, high) - low) / scale``::
 
-    The soft tail is bounded like the clipped one (in ``(-shift, 1 - shift]``, never above its value at ``high``)
-    but never flat: below ``high`` the reward falls as one over the square root of how far ``w . phi`` lies
-    below it, so far from the data it still points back to them. On the data (``d <= 1``) it spans ``[0.5, 1]``
-    before the shift.
+        R = TAIL_SHARE + (1 - TAIL_SHARE) u - shift        where u >= 0 (the data's range: linear)
+        R = TAIL_SHARE / (1 + sqrt(-u)) - shift            below it
+
+    The soft tail is continuous and bounded like the clipped map (in ``(-shift, 1 - shift]``, never above its value
+    at ``high``), but never flat: below the data's least value ``low`` the reward keeps falling, as one over the
+    square root of the distance, so far from the data it still points back to them. The data's range keeps
+    ``1 - TAIL_SHARE`` of the unit (0.9).
 
     :param feature_map: ``phi(s, a)``
     :param weights: (d,) reward weights ``w``
     :param observation_space: the space observations come from (for preprocessing)
     :param device: where ``phi`` is computed
-    :param shift: subtracted from ``w . phi`` (0: the raw reward); with the soft tail, from ``1 / (1 + sqrt(d))``
+    :param shift: subtracted from ``w . phi`` (0: the raw reward); with the soft tail, from the mapped value
     :param scale: then divides it (> 0, so the ranking of any two policies is that of the raw reward); with the
-        soft tail, the unit of ``d``
-    :param clip: ``(low, high)`` bounds of ``w . phi``, applied first (None: unbounded); the soft tail needs it
-        and uses ``high`` only
+        soft tail, the unit of ``u``
+    :param clip: ``(low, high)`` bounds of ``w . phi``, applied first (None: unbounded); the soft tail needs them
     :param tail: ``"clip"`` or ``"soft"``, the two formulas above
     :param next_state: score a transition by the state it leads to: with ``next_observations`` given, ``phi`` is
         computed on them (``phi`` should then be a state basis, whose action part carries no weight). Called with
@@ -155,8 +159,10 @@ class LearnedReward:
     def _transform(self, values: np.ndarray) -> np.ndarray:
         if self.tail == "soft":
             assert self.clip is not None  # checked at construction
-            below = (self.clip[1] - np.minimum(values, self.clip[1])) / self.scale
-            return (1.0 / (1.0 + np.sqrt(below)) - self.shift).astype(np.float32)
+            u = (np.minimum(values, self.clip[1]) - self.clip[0]) / self.scale
+            inside = TAIL_SHARE + (1.0 - TAIL_SHARE) * u
+            below = TAIL_SHARE / (1.0 + np.sqrt(np.maximum(-u, 0.0)))
+            return (np.where(u >= 0, inside, below) - self.shift).astype(np.float32)
         if self.clip is not None:
             values = np.clip(values, *self.clip)
         return ((values - self.shift) / self.scale).astype(np.float32)

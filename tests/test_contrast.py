@@ -26,6 +26,7 @@ from sb3_batchirl.irl import contrast as ctr
 from sb3_batchirl.irl.batch_irl import BATCHIRL_FILE_VERSION
 from sb3_batchirl.irl.feature_expectations import expert_feature_expectations
 from sb3_batchirl.irl.max_margin import max_margin_weights
+from sb3_batchirl.rewards import TAIL_SHARE
 
 N, A, GAMMA, T = 7, 2, 0.9, 20
 EDGES = (0, N - 1)  # falling off the chain ends the episode
@@ -312,7 +313,7 @@ def test_learned_reward_is_standardised_with_the_datas_sign(mountaincar: BatchIR
     reward = mountaincar.learned_reward(*steps).astype(np.float64)
     raw = mountaincar.learned_reward_raw(*steps).astype(np.float64)
     # MountainCar's demonstrations end at the goal: a cost, the best of the steps and goal states at 0 and the worst
-    # of them at 1 / (1 + 1) - 1 = -0.5 (the range of the steps and goals together is the soft tail's unit).
+    # at TAIL_SHARE - 1 = -0.9 (the range of the steps and goals together is the unit), linear in between.
     goals = flat["next_observations"][mountaincar.run_state.train.traj_ends - 1]
     goal_raw = mountaincar.learned_reward_raw.all_actions(goals).reshape(-1).astype(np.float64)
     everything = np.concatenate([raw, goal_raw])
@@ -321,10 +322,12 @@ def test_learned_reward_is_standardised_with_the_datas_sign(mountaincar: BatchIR
     best = max(reward.max(), mountaincar.learned_reward.all_actions(goals).max())
     assert best == pytest.approx(0.0, abs=1e-5) and reward.max() <= 1e-6
     span = everything.max() - everything.min()
-    assert transform["high"] == pytest.approx(everything.max(), abs=1e-5)
+    assert transform["low"] == pytest.approx(everything.min(), abs=1e-5)
     assert transform["scale"] == pytest.approx(span, rel=1e-4)
-    np.testing.assert_allclose(reward, 1.0 / (1.0 + np.sqrt((everything.max() - raw) / span)) - 1.0, atol=1e-4)
-    assert min(reward.min(), mountaincar.learned_reward.all_actions(goals).min()) == pytest.approx(-0.5, abs=1e-4)
+    linear = TAIL_SHARE + (1 - TAIL_SHARE) * (raw - everything.min()) / span - 1.0
+    np.testing.assert_allclose(reward, linear, atol=1e-4)
+    worst = min(reward.min(), mountaincar.learned_reward.all_actions(goals).min())
+    assert worst == pytest.approx(TAIL_SHARE - 1.0, abs=1e-4)
     assert {r.name for r in mountaincar.contrast_rollouts} == set(ctr.DEFAULT_CONTRAST)
 
 
@@ -337,8 +340,9 @@ def test_the_reward_keeps_to_the_datas_range_off_the_data(mountaincar: BatchIRL)
     reward = mountaincar.learned_reward(far, acts)
     assert reward.max() <= 1e-6 and reward.min() > -1.0  # a cost: never above 0 (the data's best), never -1
     raw = mountaincar.learned_reward_raw(far, acts).astype(np.float64)
-    below = (transform["high"] - np.minimum(raw, transform["high"])) / transform["scale"]
-    np.testing.assert_allclose(reward, 1.0 / (1.0 + np.sqrt(below)) - 1.0, rtol=1e-5, atol=1e-5)
+    u = (np.minimum(raw, transform["high"]) - transform["low"]) / transform["scale"]
+    soft = np.where(u >= 0, TAIL_SHARE + (1 - TAIL_SHARE) * u, TAIL_SHARE / (1 + np.sqrt(np.abs(u))))
+    np.testing.assert_allclose(reward, soft - 1.0, rtol=1e-5, atol=1e-5)
     # Farther from the data is worse, but never flat: the reward still tells two far states apart.
     order = np.argsort(raw)
     assert np.all(np.diff(reward[order]) >= -1e-6) and len(set(np.round(reward, 6))) > 1

@@ -9,7 +9,13 @@ import torch as th
 from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_batchirl.features import StateActionFeatures
-from sb3_batchirl.rewards import LearnedReward, LearnedRewardVecEnvWrapper, LearnedRewardWrapper, transition_rewards
+from sb3_batchirl.rewards import (
+    TAIL_SHARE,
+    LearnedReward,
+    LearnedRewardVecEnvWrapper,
+    LearnedRewardWrapper,
+    transition_rewards,
+)
 
 
 def _reward(seed: int = 0, next_state: bool = False) -> LearnedReward:
@@ -140,30 +146,27 @@ def test_offline_relabelling_hands_next_states_to_a_next_state_reward() -> None:
 
 @pytest.mark.parametrize("shift", [0.0, 1.0])
 def test_the_soft_tail_is_bounded_by_the_datas_best_and_never_flat(shift: float) -> None:
-    """``1 / (1 + sqrt(d))`` with ``d = (high - min(v, high)) / scale``: exact values at known points."""
+    """Linear from ``TAIL_SHARE`` at ``low`` to 1 at ``high``, capped there, ``TAIL_SHARE / (1 + sqrt(-u))`` below."""
     plain = _reward()
     obs = np.random.default_rng(4).normal(size=(200, 4)).astype(np.float32) * 3
     acts = np.zeros(200, dtype=np.int64)
     raw = plain(obs, acts).astype(np.float64)
-    high, scale = float(np.median(raw)), 0.25
+    low, high = np.quantile(raw, [0.4, 0.6])
+    scale = high - low
+    space = plain.observation_space
     soft = LearnedReward(
-        plain.feature_map,
-        plain.weights,
-        plain.observation_space,
-        shift=shift,
-        scale=scale,
-        clip=(high - scale, high),
-        tail="soft",
+        plain.feature_map, plain.weights, space, shift=shift, scale=scale, clip=(low, high), tail="soft"
     )
     got = soft(obs, acts).astype(np.float64)
-    expected = np.where(raw >= high, 1.0, 1.0 / (1.0 + np.sqrt(np.maximum(high - raw, 0) / scale))) - shift
+    u = (np.minimum(raw, high) - low) / scale
+    expected = np.where(u >= 0, TAIL_SHARE + (1 - TAIL_SHARE) * u, TAIL_SHARE / (1 + np.sqrt(np.abs(u)))) - shift
     np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-6)
-    assert got.max() <= 1.0 - shift + 1e-6 and got.min() > -shift  # within one unit, never reaching its floor
-    below = raw < high - scale  # past the data's worst, the hard clip is flat; the soft tail keeps the order
-    assert len(set(np.round(got[below], 7))) == int(below.sum())
-    at_worst = high - scale  # one unit below the best: exactly 1/2
-    assert float(soft._transform(np.array([at_worst]))[0]) == pytest.approx(0.5 - shift, abs=1e-6)
+    assert got.max() == pytest.approx(1.0 - shift, abs=1e-6) and got.min() > -shift  # within one unit, above its floor
+    below = raw < low  # the hard clip is flat there; the soft tail keeps every state's order
+    assert below.sum() > 50 and len(set(np.round(got[below], 7))) == int(below.sum())
+    ends = soft._transform(np.array([low, high, high + 5.0, low - 4 * scale]))
+    np.testing.assert_allclose(ends, np.array([TAIL_SHARE, 1.0, 1.0, TAIL_SHARE / 3]) - shift, atol=1e-6)
     with pytest.raises(ValueError, match="tail must be one of"):
-        LearnedReward(plain.feature_map, plain.weights, plain.observation_space, tail="soft")
+        LearnedReward(plain.feature_map, plain.weights, space, tail="soft")
     with pytest.raises(ValueError, match="tail must be one of"):
-        LearnedReward(plain.feature_map, plain.weights, plain.observation_space, clip=(0, 1), tail="hard")
+        LearnedReward(plain.feature_map, plain.weights, space, clip=(0, 1), tail="hard")

@@ -6,14 +6,15 @@ episodes can end: a reward of one sign already says "keep going" (positive) or "
 information the data hold, so it is taken from them:
 
 * **tail** (pessimism): no state off the data pays more than the best the data show, ``high``: an agent cannot find
-  reward where the demonstrations give no evidence of it. Below the data's range the reward falls softly, as
-  ``1 / (1 + sqrt(d))`` with ``d`` how far ``w . phi`` lies below ``high`` in units of its range on the data
-  (``tail="soft"``, the default). The former hard clip at the data's least value (``tail="clip"``) left the reward
-  flat everywhere off the data: an agent that started there saw no slope back. Measured on fixed-horizon
-  CartPole (100 demonstrations, seed 2), where the expert's pole stays within about 0.03 rad: fresh PPO scored
-  0.04 on the clipped reward and 1.00 on the soft one;
+  reward where the demonstrations give no evidence of it. Below the data's least value ``low`` the reward does not go
+  flat: it falls softly, as one over the square root of the distance, within the lowest tenth of the unit
+  (``tail="soft"``, the default; :class:`~sb3_batchirl.rewards.LearnedReward`). The former hard clip at ``low``
+  (``tail="clip"``) left the reward flat everywhere off the data, and an agent that started there saw no slope back.
+  Measured on fixed-horizon CartPole (100 demonstrations), where the expert's pole stays within about 0.03 rad: fresh
+  PPO scored 0.04 on seed 2 with the clip. A soft tail over the whole unit, ``1 / (1 + sqrt(d))``, fixed that seed
+  but halved the data's share of the unit, and DQN then scored -0.03 on seed 0 (1.00 with the clip);
 * **scale**: measure ``w . phi`` in units of its range on the demonstrations, so that the reward lies in one unit,
-  (0, 1] or (-1, 0] after the sign rule (the data themselves fill [0.5, 1] or [-0.5, 0]): the size of the classic
+  (0, 1] or (-1, 0] after the sign rule (the data themselves fill [0.1, 1] or [-0.9, 0]): the size of the classic
   tasks' own per-step rewards, which agents' default hyperparameters are tuned to (a std-scaled reward sat some 10
   units above 0 on CartPole, in Q-values of 1000);
 * **sign rule**: when most demonstrations end by termination (the expert reached its goal), shift so that the
@@ -59,7 +60,7 @@ def fit_reward_transform(raw: LearnedReward, demos: DemonstrationBuffer) -> dict
     :param demos: the demonstrations (BatchIRL's training split)
     :return: JSON-able transform: ``sign`` is ``"cost"`` (<= 0) or ``"gain"`` (>= 0), ``low`` and ``high`` the raw
         reward's range on the data, ``shift`` and ``scale`` the clipped tail's linear map (``scale`` is also the
-        soft tail's unit), ``tail`` ``"soft"``
+        soft tail's unit), ``tail`` ``"soft"`` (:class:`~sb3_batchirl.rewards.LearnedReward` gives the formula)
     """
     flat = demos.flat()
     obs, actions, landed = flat["observations"], flat["actions"], flat["next_observations"]
