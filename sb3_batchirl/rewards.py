@@ -45,7 +45,7 @@ def transition_rewards(
 
 TAILS = ("clip", "soft")
 #: The share of the reward's unit that the soft tail takes below the data's range.
-TAIL_SHARE = 0.1
+TAIL_SHARE = 0.01
 
 
 class LearnedReward:
@@ -58,7 +58,8 @@ class LearnedReward:
     The soft tail is continuous and bounded like the clipped map (in ``(-shift, 1 - shift]``, never above its value
     at ``high``), but never flat: below the data's least value ``low`` the reward keeps falling, as one over the
     square root of the distance, so far from the data it still points back to them. The data's range keeps
-    ``1 - TAIL_SHARE`` of the unit (0.9).
+    ``1 - TAIL_SHARE`` of the unit (0.99): a value learner sees nearly the hard clip's targets, while a
+    policy-gradient learner, which normalises its advantages, still feels the tail's slope.
 
     :param feature_map: ``phi(s, a)``
     :param weights: (d,) reward weights ``w``

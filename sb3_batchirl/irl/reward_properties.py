@@ -50,8 +50,8 @@ class LearnedRewardProperties(RunStateProperties):
         (:attr:`reward_transform`, see :mod:`sb3_batchirl.irl.reward_transform`).
 
         With ``low`` and ``high`` the least and largest values of ``w . phi`` on the training demonstrations and the
-        goal states they end in: linear from 0.1 at ``low`` to 1 at ``high``, never above 1 (nothing off the data
-        pays more than the best the data show), and below ``low`` a soft tail in (0, 0.1) that keeps sloping back
+        goal states they end in: linear from 0.01 at ``low`` to 1 at ``high``, never above 1 (nothing off the data
+        pays more than the best the data show), and below ``low`` a soft tail in (0, 0.01) that keeps sloping back
         to the data from far away (``tail="soft"``, see :class:`~sb3_batchirl.rewards.LearnedReward`). The sign
         rule subtracts 1 when most demonstrations end by termination (a cost, in (-1, 0]); otherwise the reward is
         a gain in (0, 1]. None of this changes which of two states the reward prefers.

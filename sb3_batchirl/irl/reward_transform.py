@@ -7,14 +7,14 @@ information the data hold, so it is taken from them:
 
 * **tail** (pessimism): no state off the data pays more than the best the data show, ``high``: an agent cannot find
   reward where the demonstrations give no evidence of it. Below the data's least value ``low`` the reward does not go
-  flat: it falls softly, as one over the square root of the distance, within the lowest tenth of the unit
+  flat: it falls softly, as one over the square root of the distance, within the lowest hundredth of the unit
   (``tail="soft"``, the default; :class:`~sb3_batchirl.rewards.LearnedReward`). The former hard clip at ``low``
   (``tail="clip"``) left the reward flat everywhere off the data, and an agent that started there saw no slope back.
   Measured on fixed-horizon CartPole (100 demonstrations), where the expert's pole stays within about 0.03 rad: fresh
   PPO scored 0.04 on seed 2 with the clip. A soft tail over the whole unit, ``1 / (1 + sqrt(d))``, fixed that seed
   but halved the data's share of the unit, and DQN then scored -0.03 on seed 0 (1.00 with the clip);
 * **scale**: measure ``w . phi`` in units of its range on the demonstrations, so that the reward lies in one unit,
-  (0, 1] or (-1, 0] after the sign rule (the data themselves fill [0.1, 1] or [-0.9, 0]): the size of the classic
+  (0, 1] or (-1, 0] after the sign rule (the data themselves fill [0.01, 1] or [-0.99, 0]): the size of the classic
   tasks' own per-step rewards, which agents' default hyperparameters are tuned to (a std-scaled reward sat some 10
   units above 0 on CartPole, in Q-values of 1000);
 * **sign rule**: when most demonstrations end by termination (the expert reached its goal), shift so that the
