@@ -26,6 +26,7 @@ from sb3_batchirl.irl import contrast as ctr
 from sb3_batchirl.irl.batch_irl import BATCHIRL_FILE_VERSION
 from sb3_batchirl.irl.feature_expectations import expert_feature_expectations
 from sb3_batchirl.irl.max_margin import max_margin_weights
+from sb3_batchirl.irl.reward_transform import transformed_reward
 from sb3_batchirl.rewards import TAIL_SHARE
 
 N, A, GAMMA, T = 7, 2, 0.9, 20
@@ -312,22 +313,21 @@ def test_learned_reward_is_standardised_with_the_datas_sign(mountaincar: BatchIR
     steps = flat["observations"], flat["actions"], flat["next_observations"]  # a step is paid for where it leads
     reward = mountaincar.learned_reward(*steps).astype(np.float64)
     raw = mountaincar.learned_reward_raw(*steps).astype(np.float64)
-    # MountainCar's demonstrations end at the goal: a cost, the best of the steps and goal states at 0 and the worst
-    # at TAIL_SHARE - 1 = -0.9 (the range of the steps and goals together is the unit), linear in between.
+    # MountainCar's demonstrations end at the goal: a cost, <= 0 on every demonstration step and goal state (the
+    # best of them at 0), scaled by the range of the steps and goals together (spanning [-1, 0]).
     goals = flat["next_observations"][mountaincar.run_state.train.traj_ends - 1]
     goal_raw = mountaincar.learned_reward_raw.all_actions(goals).reshape(-1).astype(np.float64)
     everything = np.concatenate([raw, goal_raw])
-    transform = mountaincar.reward_transform
-    assert transform["sign"] == "cost" and transform["tail"] == "soft"
+    assert mountaincar.reward_transform["sign"] == "cost" and mountaincar.reward_transform["tail"] == "clip"
     best = max(reward.max(), mountaincar.learned_reward.all_actions(goals).max())
     assert best == pytest.approx(0.0, abs=1e-5) and reward.max() <= 1e-6
     span = everything.max() - everything.min()
-    assert transform["low"] == pytest.approx(everything.min(), abs=1e-5)
-    assert transform["scale"] == pytest.approx(span, rel=1e-4)
-    linear = TAIL_SHARE + (1 - TAIL_SHARE) * (raw - everything.min()) / span - 1.0
-    np.testing.assert_allclose(reward, linear, atol=1e-4)
-    worst = min(reward.min(), mountaincar.learned_reward.all_actions(goals).min())
-    assert worst == pytest.approx(TAIL_SHARE - 1.0, abs=1e-4)
+    np.testing.assert_allclose(reward, (raw - everything.max()) / span, rtol=1e-4, atol=1e-4)
+    assert reward.min() >= -1.0 - 1e-5
+    # The soft tail, when chosen, agrees with the clip on the data's range up to its 1% share.
+    soft = transformed_reward(mountaincar.learned_reward_raw, {**mountaincar.reward_transform, "tail": "soft"})
+    u = (raw - everything.min()) / span
+    np.testing.assert_allclose(soft(*steps), TAIL_SHARE + (1 - TAIL_SHARE) * u - 1.0, atol=1e-4)
     assert {r.name for r in mountaincar.contrast_rollouts} == set(ctr.DEFAULT_CONTRAST)
 
 
@@ -337,12 +337,19 @@ def test_the_reward_keeps_to_the_datas_range_off_the_data(mountaincar: BatchIRL)
     far = np.array([[-1.2, 0.07], [0.6, -0.07], [-0.5, 0.0]], dtype=np.float32) * np.array([[1.0, 1.0]])
     far = np.concatenate([far, far * 3.0]).astype(np.float32)  # outside the observation space too
     acts = np.zeros(len(far), dtype=np.int64)
+    lowest = (transform["low"] - transform["shift"]) / transform["scale"]
     reward = mountaincar.learned_reward(far, acts)
-    assert reward.max() <= 1e-6 and reward.min() > -1.0  # a cost: never above 0 (the data's best), never -1
+    assert reward.max() <= 1e-6 and reward.min() >= lowest - 1e-5  # a cost: never above 0, never below the worst
     raw = mountaincar.learned_reward_raw(far, acts).astype(np.float64)
-    u = (np.minimum(raw, transform["high"]) - transform["low"]) / transform["scale"]
-    soft = np.where(u >= 0, TAIL_SHARE + (1 - TAIL_SHARE) * u, TAIL_SHARE / (1 + np.sqrt(np.abs(u))))
-    np.testing.assert_allclose(reward, soft - 1.0, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        reward,
+        (np.clip(raw, transform["low"], transform["high"]) - transform["shift"]) / transform["scale"],
+        rtol=1e-5,
+        atol=1e-5,
+    )
+    # The soft tail (opt-in) keeps telling far states apart where the clip is flat.
+    reward = transformed_reward(mountaincar.learned_reward_raw, {**transform, "tail": "soft"})(far, acts)
+    assert reward.max() <= 1e-6 and reward.min() > -1.0
     # Farther from the data is worse, but never flat: the reward still tells two far states apart.
     order = np.argsort(raw)
     assert np.all(np.diff(reward[order]) >= -1e-6) and len(set(np.round(reward, 6))) > 1

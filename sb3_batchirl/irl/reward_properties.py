@@ -49,15 +49,15 @@ class LearnedRewardProperties(RunStateProperties):
         the reward's basis (:attr:`reward_features`), under the transform the data call for
         (:attr:`reward_transform`, see :mod:`sb3_batchirl.irl.reward_transform`).
 
-        With ``low`` and ``high`` the least and largest values of ``w . phi`` on the training demonstrations and the
-        goal states they end in: linear from 0.01 at ``low`` to 1 at ``high``, never above 1 (nothing off the data
-        pays more than the best the data show), and below ``low`` a soft tail in (0, 0.01) that keeps sloping back
-        to the data from far away (``tail="soft"``, see :class:`~sb3_batchirl.rewards.LearnedReward`). The sign
-        rule subtracts 1 when most demonstrations end by termination (a cost, in (-1, 0]); otherwise the reward is
-        a gain in (0, 1]. None of this changes which of two states the reward prefers.
-        :attr:`learned_reward_raw` is the untransformed ``w . phi``. Files before version 4 give the clipped linear
-        map ``(clip(w . phi, low, high) - shift) / scale``; one from before the clip (file version 2) is not
-        clipped; one from before the transform (sb3_batchirl < 0.2) gives the raw reward, with a warning.
+        By default ``(clip(w . phi, low, high) - shift) / scale``: ``low`` and ``high`` are the least and largest
+        values of ``w . phi`` on the training demonstrations and the goal states they end in (off the data the
+        reward never pays more than the data show, nor less), ``scale = high - low``, and the sign rule sets
+        ``shift``: a cost in [-1, 0] when most demonstrations end by termination, otherwise a gain in [0, 1]. A
+        transform with ``tail="soft"`` keeps a slope below ``low`` instead (see
+        :class:`~sb3_batchirl.rewards.LearnedReward`). None of this changes which of two states the reward prefers
+        on the data's range. :attr:`learned_reward_raw` is the untransformed ``w . phi``. A file from before the
+        clip (file version 2) is not clipped; one from before the transform (sb3_batchirl < 0.2) gives the raw
+        reward, with a warning.
         """
         if self.reward_transform is None:
             warnings.warn("this BatchIRL model has no reward transform (an older file): the raw w . phi", stacklevel=2)

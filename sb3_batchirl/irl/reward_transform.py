@@ -5,18 +5,16 @@ an offset. Neither changes which of two policies the reward prefers, but both ch
 episodes can end: a reward of one sign already says "keep going" (positive) or "finish" (negative). The sign is
 information the data hold, so it is taken from them:
 
-* **tail** (pessimism): no state off the data pays more than the best the data show, ``high``: an agent cannot find
-  reward where the demonstrations give no evidence of it. Below the data's least value ``low`` the reward does not go
-  flat: it falls softly, as one over the square root of the distance, within the lowest hundredth of the unit
-  (``tail="soft"``, the default; :class:`~sb3_batchirl.rewards.LearnedReward`). The former hard clip at ``low``
-  (``tail="clip"``) left the reward flat everywhere off the data, and an agent that started there saw no slope back.
-  Measured on fixed-horizon CartPole (100 demonstrations), where the expert's pole stays within about 0.03 rad: fresh
-  PPO scored 0.04 on seed 2 with the clip. A soft tail over the whole unit, ``1 / (1 + sqrt(d))``, fixed that seed
-  but halved the data's share of the unit, and DQN then scored -0.03 on seed 0 (1.00 with the clip);
-* **scale**: measure ``w . phi`` in units of its range on the demonstrations, so that the reward lies in one unit,
-  (0, 1] or (-1, 0] after the sign rule (the data themselves fill [0.01, 1] or [-0.99, 0]): the size of the classic
-  tasks' own per-step rewards, which agents' default hyperparameters are tuned to (a std-scaled reward sat some 10
-  units above 0 on CartPole, in Q-values of 1000);
+* **clip** (pessimism): bound the reward by its least and largest values on the demonstrations, so that no state
+  off the data pays more than the best the data show (nor less than the worst): an agent cannot find reward where
+  the demonstrations give no evidence of it (``tail="clip"``, the default). A soft tail below the data's least value
+  (``tail="soft"``, :class:`~sb3_batchirl.rewards.LearnedReward`), which keeps sloping back to the data, is there
+  to choose: on fixed-horizon CartPole (100 demonstrations, 3 seeds) fresh PPO scored 0.13, 1.00, 0.98 on it
+  against 1.00, 1.00, 0.04 with the clip (DQN 1.00 on every seed with both), and DQN on fixed-horizon MountainCar
+  (seed 0) scored 0.17 on it against about 0.76 with the clip;
+* **scale**: divide by the reward's range on the demonstrations, so that it spans exactly one unit there, [0, 1]
+  or [-1, 0] after the sign rule: the size of the classic tasks' own per-step rewards, which agents' default
+  hyperparameters are tuned to (a std-scaled reward sat some 10 units above 0 on CartPole, in Q-values of 1000);
 * **sign rule**: when most demonstrations end by termination (the expert reached its goal), shift so that the
   reward is <= 0 everywhere (a cost: ending sooner pays); when most are cut by a time limit (the expert kept
   going), so that it is >= 0 everywhere (surviving pays).
@@ -60,7 +58,7 @@ def fit_reward_transform(raw: LearnedReward, demos: DemonstrationBuffer) -> dict
     :param demos: the demonstrations (BatchIRL's training split)
     :return: JSON-able transform: ``sign`` is ``"cost"`` (<= 0) or ``"gain"`` (>= 0), ``low`` and ``high`` the raw
         reward's range on the data, ``shift`` and ``scale`` the clipped tail's linear map (``scale`` is also the
-        soft tail's unit), ``tail`` ``"soft"`` (:class:`~sb3_batchirl.rewards.LearnedReward` gives the formula)
+        soft tail's unit), ``tail`` ``"clip"`` (:class:`~sb3_batchirl.rewards.LearnedReward` gives both formulas)
     """
     flat = demos.flat()
     obs, actions, landed = flat["observations"], flat["actions"], flat["next_observations"]
@@ -82,14 +80,14 @@ def fit_reward_transform(raw: LearnedReward, demos: DemonstrationBuffer) -> dict
         "sign": "cost" if cost else "gain",
         "low": low,
         "high": high,
-        "tail": "soft",
+        "tail": "clip",
     }
 
 
 def transformed_reward(raw: LearnedReward, transform: dict[str, Any]) -> LearnedReward:
-    """``raw`` (the untransformed ``w . phi``) under a transform of :func:`fit_reward_transform` or a file: the
-    soft tail, or (a transform without ``tail``, from file version 3 and before) the clipped one; a file from
-    before the clip (version 2) is neither clipped nor bounded."""
+    """``raw`` (the untransformed ``w . phi``) under a transform of :func:`fit_reward_transform` or a file: its
+    ``tail`` (``"clip"`` when it names none, as before file version 4); a file from before the clip (version 2)
+    is neither clipped nor bounded."""
     clip = None if transform.get("low") is None else (float(transform["low"]), float(transform["high"]))
     soft = transform.get("tail", "clip") == "soft"
     shift = (1.0 if transform["sign"] == "cost" else 0.0) if soft else transform["shift"]
