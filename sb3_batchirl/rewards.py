@@ -58,8 +58,9 @@ class LearnedReward:
     The soft tail is continuous and bounded like the clipped map (in ``(-shift, 1 - shift]``, never above its value
     at ``high``), but never flat: below the data's least value ``low`` the reward keeps falling, as one over the
     square root of the distance, so far from the data it still points back to them. The data's range keeps
-    ``1 - TAIL_SHARE`` of the unit (0.99): a value learner sees nearly the hard clip's targets, while a
-    policy-gradient learner, which normalises its advantages, still feels the tail's slope.
+    ``1 - TAIL_SHARE`` of the unit (0.99), so a value learner sees nearly the hard clip's targets. The clip is the
+    default; measured, the soft tail did not make fresh agents more reliable
+    (:mod:`sb3_batchirl.irl.reward_transform`).
 
     :param feature_map: ``phi(s, a)``
     :param weights: (d,) reward weights ``w``
@@ -69,12 +70,12 @@ class LearnedReward:
     :param scale: then divides it (> 0, so the ranking of any two policies is that of the raw reward); with the
         soft tail, the unit of ``u``
     :param clip: ``(low, high)`` bounds of ``w . phi``, applied first (None: unbounded); the soft tail needs them
-    :param tail: ``"clip"`` or ``"soft"``, the two formulas above
     :param next_state: score a transition by the state it leads to: with ``next_observations`` given, ``phi`` is
         computed on them (``phi`` should then be a state basis, whose action part carries no weight). Called with
         ``(obs, actions)`` alone, such a reward scores ``obs`` itself. An action's effect then shows in the
         reward of the step it is taken in, not one step later; this is how BatchIRL's discriminator reward is
         defined (it is fitted to the states actions lead to)
+    :param tail: ``"clip"`` or ``"soft"``, the two formulas above
     """
 
     def __init__(
