@@ -104,7 +104,8 @@ def default_reward_of(model: BatchIRL) -> LearnedReward:
         model.seed,
         model.gamma,
     )
-    raw = LearnedReward(basis, w, model.observation_space, next_state=True)  # the quadratic basis: BatchIRL's
+    # BatchIRL's rule (reward_scores_next_state): a basis of the discriminator's own scores next states
+    raw = LearnedReward(basis, w, model.observation_space, next_state=basis is not model.feature_map)
     return transformed_reward(raw, fit_reward_transform(raw, train))
 
 

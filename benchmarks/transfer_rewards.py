@@ -27,6 +27,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 from benchmarks.methods import METHOD_NAMES, method_config
 from sb3_batchirl.cli.zoo import deep_merge
 from sb3_batchirl.data.buffer import DemonstrationBuffer
+from sb3_batchirl.rewards import transition_rewards
 
 BASES = ("state_action", "state_only", "state_max")
 TRANSFORMS = ("normalised", "signed", "shaped")
@@ -91,11 +92,10 @@ class ModeReward:
         dones: Any = None,
     ) -> np.ndarray:
         if self.base == "state_action":
-            landed = next_observations if self.next_state else None
-            if landed is None:
+            if next_observations is None:
                 raw = self.reward(observations, actions)
             else:
-                raw = self.reward(observations, actions, landed, dones)  # type: ignore[call-arg]
+                raw = transition_rewards(self.reward, observations, actions, next_observations)
             return ((raw - self.shift) / self.scale).astype(np.float32)
         if len(np.asarray(actions).reshape(-1)) != len(observations):
             raise ValueError(f"got {len(observations)} observations but {np.asarray(actions).size} actions")

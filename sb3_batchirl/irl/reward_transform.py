@@ -29,7 +29,7 @@ import numpy as np
 from sb3_batchirl.common.chunks import even_slices
 from sb3_batchirl.common.policies import CHUNK_ROWS
 from sb3_batchirl.data.buffer import DemonstrationBuffer
-from sb3_batchirl.rewards import LearnedReward, transition_rewards
+from sb3_batchirl.rewards import TAILS, LearnedReward, transition_rewards
 
 __all__ = [
     "demonstrations_end_by_termination",
@@ -89,8 +89,8 @@ def transformed_reward(raw: LearnedReward, transform: dict[str, Any]) -> Learned
     ``tail`` (``"clip"`` when it names none, as before file version 4); a file from before the clip (version 2)
     is neither clipped nor bounded."""
     clip = None if transform.get("low") is None else (float(transform["low"]), float(transform["high"]))
-    soft = transform.get("tail", "clip") == "soft"
-    shift = (1.0 if transform["sign"] == "cost" else 0.0) if soft else transform["shift"]
+    tail = transform.get("tail", "clip")
+    shift = (1.0 if transform["sign"] == "cost" else 0.0) if tail == "soft" else transform["shift"]
     return LearnedReward(
         raw.feature_map,
         raw.weights,
@@ -100,7 +100,7 @@ def transformed_reward(raw: LearnedReward, transform: dict[str, Any]) -> Learned
         transform["scale"],
         clip,
         raw.next_state,
-        "soft" if soft else "clip",
+        tail,
     )
 
 
@@ -125,6 +125,6 @@ def parse_reward_transform(value: Any) -> dict[str, Any] | None:
         )
     if value["sign"] not in ("cost", "gain"):
         raise ValueError(f"reward_transform's sign must be 'cost' or 'gain', got {value['sign']!r}")
-    if value.get("tail", "clip") not in ("clip", "soft"):
-        raise ValueError(f"reward_transform's tail must be 'clip' or 'soft', got {value['tail']!r}")
+    if value.get("tail", "clip") not in TAILS:
+        raise ValueError(f"reward_transform's tail must be one of {TAILS}, got {value['tail']!r}")
     return dict(value)
