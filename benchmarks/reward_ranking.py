@@ -33,6 +33,7 @@ from sb3_batchirl import BatchIRL, LearnedReward
 from sb3_batchirl.data.bundled import load_demonstrations
 from sb3_batchirl.data.experts import load_expert
 from sb3_batchirl.irl import contrast as ctr
+from sb3_batchirl.irl.discriminator import fit_discriminator
 from sb3_batchirl.irl.reward_transform import fit_reward_transform, transformed_reward
 from sb3_batchirl.rewards import transition_rewards
 
@@ -94,7 +95,7 @@ def default_reward_of(model: BatchIRL) -> LearnedReward:
     train, val = model.run_state.train, model.run_state.val
     assert model.tril is not None and model.feature_map is not None and train is not None and val is not None
     settings = ctr.ContrastSettings()
-    w, _, basis = ctr.fit_discriminator(
+    w, _, basis = fit_discriminator(
         ctr.DEFAULT_CONTRAST,
         train,
         val,

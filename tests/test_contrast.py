@@ -21,8 +21,9 @@ from torch import nn
 from sb3_batchirl import BatchIRL, load_demonstrations
 from sb3_batchirl.data import DemonstrationBuffer
 from sb3_batchirl.dynamics import DynamicsEnsemble, TabularEnsemble
-from sb3_batchirl.features import StateActionFeatures
+from sb3_batchirl.features import StateActionFeatures, quadratic_feature_map
 from sb3_batchirl.irl import contrast as ctr
+from sb3_batchirl.irl import discriminator as disc
 from sb3_batchirl.irl.batch_irl import BATCHIRL_FILE_VERSION
 from sb3_batchirl.irl.feature_expectations import expert_feature_expectations
 from sb3_batchirl.irl.max_margin import max_margin_weights
@@ -118,7 +119,7 @@ def test_contrast_ranks_the_expert_first_where_the_papers_loop_does_not() -> Non
     gaps = ctr.contrast_gaps(rollouts, demos, FM, GAMMA, settings.horizon)
     with_contrast = max_margin_weights(mu_e, [mus["pi0"]], contrast_gaps=gaps)
     assert with_contrast.status == "optimal" and ranks_expert_first(with_contrast.w)
-    w_disc, accuracy = ctr.discriminator_weights(rollouts, demos, FM, l2=1e-3)
+    w_disc, accuracy = disc.discriminator_weights(rollouts, demos, FM, l2=1e-3)
     assert ranks_expert_first(w_disc) and accuracy > 0.5
     assert not ranks_expert_first(paper.w)
 
@@ -240,8 +241,8 @@ def test_the_quadratic_discriminator_peaks_where_the_expert_is() -> None:
         np.zeros(n, dtype=np.int64),
         0.0,
     )
-    fm = ctr.quadratic_feature_map(demos.flat()["observations"], 2)
-    w, accuracy = ctr.discriminator_weights([roll], demos, fm, l2=1e-3)
+    fm = quadratic_feature_map(demos.flat()["observations"], 2)
+    w, accuracy = disc.discriminator_weights([roll], demos, fm, l2=1e-3)
     probe = np.array([[-1.0], [0.0], [1.0]], dtype=np.float32)
     feats = fm(th.as_tensor(probe), th.zeros(3, dtype=th.long)).double().numpy()
     left, centre, right = feats @ w
@@ -252,11 +253,11 @@ def test_background_states_spread_around_the_expert_within_the_bounds() -> None:
     rng = np.random.default_rng(0)
     states = rng.normal([0.0, 5.0], [1.0, 0.1], size=(2000, 2)).astype(np.float32)
     space = spaces.Box(np.array([-1.0, -np.inf]), np.array([np.inf, np.inf]), dtype=np.float32)
-    noise = ctr.background_states(states, space, 20_000, width=3.0, seed=0)
+    noise = disc.background_states(states, space, 20_000, width=3.0, seed=0)
     assert noise.shape == (20_000, 2) and noise.dtype == np.float32
     assert noise[:, 0].min() >= -1.0 and (noise[:, 0] == -1.0).mean() < 0.01  # outside dropped, not piled up
     assert noise[:, 1].mean() == pytest.approx(5.0, abs=0.01) and noise[:, 1].std() == pytest.approx(0.3, rel=0.03)
-    np.testing.assert_array_equal(noise, ctr.background_states(states, space, 20_000, width=3.0, seed=0))
+    np.testing.assert_array_equal(noise, disc.background_states(states, space, 20_000, width=3.0, seed=0))
 
 
 def test_goal_states_weigh_as_absorbing_states() -> None:
@@ -273,10 +274,10 @@ def test_goal_states_weigh_as_absorbing_states() -> None:
         terminations=np.array([False, True, False, False, False]),
         truncations=np.array([False, False, False, False, True]),
     )
-    goals, weights = ctr.absorbing_states(demos, gamma=0.9)
+    goals, weights = disc.absorbing_states(demos, gamma=0.9)
     np.testing.assert_array_equal(goals, [[2.0]])
     np.testing.assert_allclose(weights, [2 * 0.81 / (1 - 0.81)])
-    assert len(ctr.absorbing_states(demos, gamma=1.0)[0]) == 0  # undiscounted: no finite share
+    assert len(disc.absorbing_states(demos, gamma=1.0)[0]) == 0  # undiscounted: no finite share
 
 
 def test_a_user_policy_is_a_contrast_policy() -> None:

@@ -14,6 +14,7 @@ import sb3_batchirl.base_class as base_class
 import sb3_batchirl.common.policies as common_policies
 import sb3_batchirl.features.base as features
 import sb3_batchirl.irl.contrast as ctr
+import sb3_batchirl.irl.discriminator as disc
 import sb3_batchirl.irl.estimators as estimators
 import sb3_batchirl.irl.feature_expectations as feature_expectations
 import sb3_batchirl.irl.reward_transform as reward_transform
@@ -130,7 +131,7 @@ def test_contrast_fits_see_at_most_their_cap_and_all_data_below_it(
 ) -> None:
     train, val = demos.split(seed=0)
     seen: dict[str, list[int]] = {"dynamics": [], "discriminator": []}
-    fit, weights = ctr.fit_dynamics, ctr.discriminator_weights
+    fit, weights = ctr.fit_dynamics, disc.discriminator_weights
 
     def fit_spy(buffer: DemonstrationBuffer, *args: Any, **kwargs: Any) -> Any:
         seen["dynamics"].append(buffer.n_transitions)
@@ -141,11 +142,11 @@ def test_contrast_fits_see_at_most_their_cap_and_all_data_below_it(
         return weights(rollouts, buffer, *args, **kwargs)
 
     monkeypatch.setattr(ctr, "fit_dynamics", fit_spy)
-    monkeypatch.setattr(ctr, "discriminator_weights", weights_spy)
+    monkeypatch.setattr(disc, "discriminator_weights", weights_spy)
 
     def run(cap: int) -> np.ndarray:
         settings = ctr.ContrastSettings(n_starts=20, horizon=3, dynamics_features=16, max_fit_transitions=cap)
-        return ctr.fit_discriminator(ctr.DEFAULT_CONTRAST, train, val, tril.policy, tril.feature_map(), settings, 0)[0]
+        return disc.fit_discriminator(ctr.DEFAULT_CONTRAST, train, val, tril.policy, tril.feature_map(), settings, 0)[0]
 
     whole, at_cap = run(10**9), run(train.n_transitions)
     np.testing.assert_array_equal(whole, at_cap)  # up to the cap: every transition, the same weights

@@ -36,6 +36,7 @@ from sb3_batchirl.features import StateActionFeatures
 from sb3_batchirl.features.handmade import check_handmade_env
 from sb3_batchirl.irl import checkpoint as ckpt
 from sb3_batchirl.irl import contrast as ctr
+from sb3_batchirl.irl.discriminator import weight_step_inputs
 from sb3_batchirl.irl.estimators import ESTIMATORS, FEATURES, make_estimator, make_feature_map, resolve_demonstrations
 from sb3_batchirl.irl.feature_expectations import expert_feature_expectations
 from sb3_batchirl.irl.max_margin import MarginSolution, max_margin_weights, projection_step
@@ -404,7 +405,7 @@ class BatchIRL(LearnedRewardProperties, OfflineLearnMixin, BaseAlgorithm):
             return None, None
         assert self.tril is not None
         with ckpt.guard(0, "contrast", self._writer):
-            gaps, w, self.contrast_rollouts, basis = ctr.weight_step_inputs(
+            gaps, w, self.contrast_rollouts, basis = weight_step_inputs(
                 self.contrast,
                 self.contrast_kwargs,
                 self.weight_method,
