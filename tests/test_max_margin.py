@@ -271,3 +271,22 @@ def test_margin_solution_is_frozen_and_validated() -> None:
         sol.margin = 2.0  # type: ignore[misc]
     with pytest.raises(ValueError, match="status"):
         MarginSolution(np.zeros(2), 0.0, "bogus", "")
+
+
+def test_weight_step_dispatches_each_method_with_known_answers() -> None:
+    mu_e, mus = np.array([1.0, 0.0]), np.array([[0.0, 0.0], [0.0, 1.0]])
+    qp = mm.weight_step("max_margin", mu_e, mus)
+    np.testing.assert_allclose(qp.w, max_margin_weights(mu_e, mus).w)
+    w_disc = np.array([0.6, 0.8])
+    disc = mm.weight_step("discriminator", mu_e, mus, discriminator_w=w_disc)
+    assert disc.margin == pytest.approx(min(0.6, 0.6 - 0.8))  # the smallest w . (mu_E - mu_j)
+    assert np.isnan(mm.weight_step("discriminator", mu_e, mus, discriminator_w=w_disc, own_basis=True).margin)
+    # Projection from mu_0 = (0, 0): w = mu_E - mu_0, unit length (Abbeel & Ng's first step)
+    first = mm.weight_step("projection", mu_e, mus[:1])
+    np.testing.assert_allclose(first.w, [1.0, 0.0])
+    assert first.margin == pytest.approx(1.0)
+
+
+def test_weight_step_refuses_nan_weights() -> None:
+    with pytest.raises(FloatingPointError, match="discriminator weights"):
+        mm.weight_step("discriminator", np.ones(2), np.zeros((1, 2)), discriminator_w=np.array([np.nan, 1.0]))

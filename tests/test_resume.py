@@ -20,7 +20,7 @@ import torch as th
 from sb3_batchirl import BatchIRL, DemonstrationBuffer, load_demonstrations
 from sb3_batchirl.common.save_util import ModelFileError
 from sb3_batchirl.dsfn.dsfn import DSFN
-from sb3_batchirl.irl import batch_irl
+from sb3_batchirl.irl import max_margin
 from sb3_batchirl.irl.checkpoint import CheckpointMismatchError, read_checkpoint
 from sb3_batchirl.offline_dqn.losses import DoubleDQNLoss
 from sb3_batchirl.offline_dqn.offline_dqn import OfflineDDQN
@@ -280,7 +280,7 @@ def _nan_weights(solution: Any) -> Any:
 # component -> (poison, the iteration it fails in, what the kept checkpoint then holds: (stage, iterations))
 NAN_CASES: dict[str, tuple[Callable[[pytest.MonkeyPatch], None], int, tuple[str, int] | None]] = {
     "TRIL": (_nan_tril_loss, 0, None),
-    "QP": (_nan_after_calls(batch_irl, "max_margin_weights", 1, _nan_weights), 1, ("iteration", 0)),
+    "QP": (_nan_after_calls(max_margin, "max_margin_weights", 1, _nan_weights), 1, ("iteration", 0)),
     "OfflineDDQN": (_nan_after_calls(DoubleDQNLoss, "__call__", 70, _nan_loss), 2, ("iteration", 1)),
     "DSFN": (_nan_after_calls(DSFN, "evaluate", 3, _nan_mu), 2, ("iteration", 1)),
 }

@@ -39,7 +39,7 @@ from sb3_batchirl.irl import contrast as ctr
 from sb3_batchirl.irl.discriminator import weight_step_inputs
 from sb3_batchirl.irl.estimators import ESTIMATORS, FEATURES, make_estimator, make_feature_map, resolve_demonstrations
 from sb3_batchirl.irl.feature_expectations import expert_feature_expectations
-from sb3_batchirl.irl.max_margin import MarginSolution, max_margin_weights, projection_step
+from sb3_batchirl.irl.max_margin import MarginSolution, weight_step
 from sb3_batchirl.irl.model_file import BATCHIRL_FILE_VERSION, model_file_header, model_file_tensors, restore_model_file
 from sb3_batchirl.irl.records import IRLIteration, distance
 from sb3_batchirl.irl.reward_properties import LearnedRewardProperties
@@ -420,30 +420,15 @@ class BatchIRL(LearnedRewardProperties, OfflineLearnMixin, BaseAlgorithm):
         return gaps, w
 
     def _weights(self) -> MarginSolution:
-        mus = np.array([row.mu for row in self.history])
         assert self.mu_expert is not None
-        if self.weight_method == "max_margin":
-            solution = max_margin_weights(self.mu_expert, mus, contrast_gaps=self._contrast_gaps)
-        elif self.weight_method == "discriminator":
-            assert self._discriminator_w is not None
-            w = self._discriminator_w  # expert against contrast: the same w every iteration
-            own_basis = self.run_state.reward_features is not None  # no mu in its basis: no margin to report
-            margin = float("nan") if own_basis else float(np.min((self.mu_expert - mus) @ w))
-            message = "discriminator" + ("" if own_basis else "; margin over the iterates")
-            solution = MarginSolution(w=w, margin=margin, status="optimal", message=message)
-        else:
-            mu_bar = None
-            for mu in mus:  # Abbeel & Ng's projection: replay the projections over the policies so far
-                w, mu_bar = projection_step(self.mu_expert, mu_bar, mu)
-            norm = float(np.linalg.norm(w))
-            status = "optimal" if norm > 1e-12 else "degenerate"
-            solution = MarginSolution(
-                w=w / norm if norm > 1e-12 else w, margin=norm, status=status, message="projection"
-            )
-        no_margin = self.weight_method == "discriminator" and self.run_state.reward_features is not None
-        if not (np.all(np.isfinite(solution.w)) and (no_margin or np.isfinite(solution.margin))):
-            raise FloatingPointError(f"the {self.weight_method} weights or margin are NaN/inf ({solution.margin})")
-        return solution
+        return weight_step(
+            self.weight_method,
+            self.mu_expert,
+            np.array([row.mu for row in self.history]),
+            self._contrast_gaps,
+            self._discriminator_w,
+            own_basis=self.run_state.reward_features is not None,
+        )
 
     def _evaluate_policy(self, i: int, policy: Any, began: float) -> IRLIteration:
         estimator, val = self.run_state.estimator, self.run_state.val

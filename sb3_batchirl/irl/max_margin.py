@@ -27,6 +27,7 @@ __all__ = [
     "min_norm_point",
     "mixture_weights",
     "projection_step",
+    "weight_step",
 ]
 
 # Relative tolerance (w.r.t. the largest difference vector) below which a vector counts as zero. OSQP with polishing
@@ -345,3 +346,40 @@ def projection_step(
         coef = 0.0 if denom <= np.finfo(np.float64).tiny else float(step @ (mu_e - bar)) / denom
         new_bar = bar + coef * step
     return mu_e - new_bar, new_bar
+
+
+def weight_step(
+    method: str,
+    mu_expert: np.ndarray,
+    mus: np.ndarray,
+    contrast_gaps: np.ndarray | None = None,
+    discriminator_w: np.ndarray | None = None,
+    own_basis: bool = False,
+) -> MarginSolution:
+    """BatchIRL's weight step: unit ``w`` from ``mu_E`` and the ``(k, d)`` feature expectations ``mus`` so far.
+
+    :param method: ``"max_margin"`` (the QP, with ``contrast_gaps`` as extra rows), ``"discriminator"`` (the fixed
+        ``discriminator_w``, expert against contrast) or ``"projection"`` (Abbeel & Ng's projection, replayed over
+        ``mus``)
+    :param own_basis: the discriminator's ``w`` lives in a basis of its own, where ``mus`` have no coordinates: no
+        margin is reported (NaN)
+    :raises FloatingPointError: the weights or the margin are NaN/inf
+    """
+    if method == "max_margin":
+        solution = max_margin_weights(mu_expert, mus, contrast_gaps=contrast_gaps)
+    elif method == "discriminator":
+        assert discriminator_w is not None  # fitted before the first iteration
+        margin = float("nan") if own_basis else float(np.min((mu_expert - mus) @ discriminator_w))
+        message = "discriminator" + ("" if own_basis else "; margin over the iterates")
+        solution = MarginSolution(w=discriminator_w, margin=margin, status="optimal", message=message)
+    else:
+        mu_bar = None
+        for mu in mus:
+            w, mu_bar = projection_step(mu_expert, mu_bar, mu)
+        norm = float(np.linalg.norm(w))
+        status = "optimal" if norm > 1e-12 else "degenerate"
+        solution = MarginSolution(w=w / norm if norm > 1e-12 else w, margin=norm, status=status, message="projection")
+    no_margin = method == "discriminator" and own_basis
+    if not (np.all(np.isfinite(solution.w)) and (no_margin or np.isfinite(solution.margin))):
+        raise FloatingPointError(f"the {method} weights or margin are NaN/inf ({solution.margin})")
+    return solution
