@@ -26,7 +26,9 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 
-from benchmarks.transfer import irl_path, train_irl
+from benchmarks.grid import EVAL_SEED_OFFSET
+from benchmarks.quality import normalised
+from benchmarks.transfer import FULL, irl_path, train_irl
 from benchmarks.transfer_agents import agent_config, score, train_agent
 from benchmarks.transfer_rewards import make_reward, source_config
 from sb3_batchirl.data.bundled import load_demonstrations
@@ -34,7 +36,6 @@ from sb3_batchirl.envs.fixed_horizon import FIXED_HORIZON_OF
 
 CACHE = Path("benchmarks/results/transfer_fixed_horizon")
 OUT = Path("benchmarks/results/transfer_seeds")
-EVAL_SEED_OFFSET = 10_000  # as benchmarks.transfer scores: never a training seed
 
 
 def replay(policy: Any, target: str, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -78,7 +79,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         for s in args.agent_seeds:
             began = time.perf_counter()
             policy, norm = train_agent(agent_config(args.agent, target), target, s, rewards[m])
-            mean, _ = score(policy, args.env, 20, EVAL_SEED_OFFSET + s, norm)
+            mean, _ = score(policy, args.env, FULL["episodes"], EVAL_SEED_OFFSET + s, norm)
             episode = replay(policy, target, EVAL_SEED_OFFSET + s)
             sums = {str(k): float(np.sum(r(*episode))) for k, r in rewards.items()}
             runs.append(
@@ -86,7 +87,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     "model_seed": m,
                     "agent_seed": s,
                     "return": mean,
-                    "score": (mean - random) / (expert - random),
+                    "score": normalised(mean, expert, random),
                     "episode_reward_sums": sums,
                     "seconds": time.perf_counter() - began,
                 }
