@@ -43,7 +43,7 @@ from sb3_batchirl.irl.max_margin import MarginSolution, weight_step
 from sb3_batchirl.irl.model_file import BATCHIRL_FILE_VERSION, model_file_header, model_file_tensors, restore_model_file
 from sb3_batchirl.irl.records import IRLIteration, distance
 from sb3_batchirl.irl.reward_properties import LearnedRewardProperties
-from sb3_batchirl.irl.reward_transform import fit_reward_transform
+from sb3_batchirl.irl.reward_transform import REWARD_CAP_QUANTILE, check_cap_quantile, fit_reward_transform
 from sb3_batchirl.irl.run_state import BatchIRLRunState
 from sb3_batchirl.offline_dqn.offline_dqn import OfflineDDQN
 from sb3_batchirl.offline_dqn.policies import DEFAULT_BCQ_THRESHOLD, OfflineQPolicy
@@ -104,6 +104,9 @@ class BatchIRL(LearnedRewardProperties, OfflineLearnMixin, BaseAlgorithm):
     :param contrast_kwargs: :class:`~sb3_batchirl.irl.contrast.ContrastSettings` (horizon, starts, ensemble size,
         stopping quantile, the discriminator's L2, basis and background, the most transitions its closed-form fits
         read)
+    :param reward_cap_quantile: where :attr:`learned_reward` is a gain (the demonstrations mostly end by a time
+        limit), its upper clip is this quantile of ``w . phi`` on the training demonstrations (1.0: their largest
+        value); a cost keeps its largest value (:mod:`sb3_batchirl.irl.reward_transform`)
     :param estimator: ``"dsfn"`` (the paper) or ``"lstd_mu"`` (the LSTD-mu baseline in the same loop)
     :param features: ``"tril"`` (the paper) or ``"handmade"`` (the paper's baseline features for the env)
     :param solver_steps: gradient steps of the offline Double DQN per iteration (warm-started across iterations)
@@ -141,6 +144,7 @@ class BatchIRL(LearnedRewardProperties, OfflineLearnMixin, BaseAlgorithm):
         weight_method: str = "discriminator",
         contrast: Sequence[Any] | None = ctr.DEFAULT_CONTRAST,
         contrast_kwargs: dict[str, Any] | None = None,
+        reward_cap_quantile: float = REWARD_CAP_QUANTILE,
         estimator: str = "dsfn",
         features: str = "tril",
         solver_steps: int = 3000,
@@ -158,6 +162,8 @@ class BatchIRL(LearnedRewardProperties, OfflineLearnMixin, BaseAlgorithm):
         _check_choices_and_tolerances(policy, weight_method, estimator, features, epsilon, delta, accuracy_change_tol)
         self.contrast = ctr.check_contrast_choice(weight_method, contrast, contrast_kwargs)
         self.contrast_kwargs = dict(contrast_kwargs or {})
+        check_cap_quantile(reward_cap_quantile, "reward_cap_quantile")
+        self.reward_cap_quantile = float(reward_cap_quantile)
         if not 0.0 < validation_fraction < 1.0 or not 0.0 <= gamma < 1.0 or n_iterations < 1 or solver_steps < 1:
             raise ValueError("need 0 < validation_fraction < 1, 0 <= gamma < 1, n_iterations >= 1, solver_steps >= 1")
         super().__init__(
@@ -500,7 +506,9 @@ class BatchIRL(LearnedRewardProperties, OfflineLearnMixin, BaseAlgorithm):
         self.policy.load_state_dict(self.iterate_states[solver_iterate - 1])
         self.policy.set_training_mode(False)
         assert self.run_state.train is not None  # set by _run
-        self.reward_transform = fit_reward_transform(self.learned_reward_raw, self.run_state.train)
+        self.reward_transform = fit_reward_transform(
+            self.learned_reward_raw, self.run_state.train, self.reward_cap_quantile
+        )
 
     # ----- files ----------------------------------------------------------------------------------
     def _run_config(self) -> dict[str, Any]:
@@ -526,6 +534,7 @@ class BatchIRL(LearnedRewardProperties, OfflineLearnMixin, BaseAlgorithm):
             "weight_method",
             "contrast",
             "contrast_kwargs",
+            "reward_cap_quantile",
             "estimator",
             "features",
             "solver_steps",

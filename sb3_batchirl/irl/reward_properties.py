@@ -49,10 +49,11 @@ class LearnedRewardProperties(RunStateProperties):
         the reward's basis (:attr:`reward_features`), under the transform the data call for
         (:attr:`reward_transform`, see :mod:`sb3_batchirl.irl.reward_transform`).
 
-        By default ``(clip(w . phi, low, high) - shift) / scale``: ``low`` and ``high`` are the least and largest
-        values of ``w . phi`` on the training demonstrations and the goal states they end in (off the data the
-        reward never pays more than the data show, nor less), ``scale = high - low``, and the sign rule sets
-        ``shift``: a cost in [-1, 0] when most demonstrations end by termination, otherwise a gain in [0, 1]. A
+        By default ``(clip(w . phi, low, high) - shift) / scale``: ``low`` is the least value of ``w . phi`` on
+        the training demonstrations and the goal states they end in, ``high`` the largest for a cost and the
+        ``reward_cap_quantile`` quantile for a gain (off the data the reward never pays more than the data show,
+        nor less), ``scale = high - low``, and the sign rule sets ``shift``: a cost in [-1, 0] when most
+        demonstrations end by termination, otherwise a gain in [0, 1]. A
         transform with ``tail="soft"`` keeps a slope below ``low`` instead (see
         :class:`~sb3_batchirl.rewards.LearnedReward`). None of this changes which of two states the reward prefers
         on the data's range. :attr:`learned_reward_raw` is the untransformed ``w . phi``. A file from before the

@@ -7,7 +7,15 @@ information the data hold, so it is taken from them:
 
 * **clip** (pessimism): bound the reward by its least and largest values on the demonstrations, so that no state
   off the data pays more than the best the data show (nor less than the worst): an agent cannot find reward where
-  the demonstrations give no evidence of it (``tail="clip"``, the default). A soft tail below the data's least value
+  the demonstrations give no evidence of it (``tail="clip"``, the default). A **gain** is capped lower, at the
+  ``cap_quantile`` quantile of its values on the demonstrations (BatchIRL's ``reward_cap_quantile``, default 0.9):
+  an expert that keeps going has no destination, so a step that pays more than its typical ones is a lure at the
+  edge of the data, where a reward linear in a basis extrapolates. Measured on fixed-horizon CartPole (100
+  demonstrations, model seed 2): fresh PPO leaned the pole into the rare steps paying the data's largest value and
+  fell (agent seeds 2-5: 0.04, 0.53, 0.14, 1.00 with the cap at the largest value; 1.00, 1.00, -0.01, 1.00 at the
+  0.9 quantile), while DQN, which climbs a flat top less reliably, lost one seed of three. A **cost** keeps its
+  largest value: its best states are the goals the demonstrations end in, and a flat top short of them is a
+  plateau to wait on (DQN on fixed-horizon MountainCar, seed 0: 0.00 with the 0.9 cap, 0.75 without). A soft tail below the data's least value
   (``tail="soft"``, :class:`~sb3_batchirl.rewards.LearnedReward`), which keeps sloping back to the data, is there
   to choose: on fixed-horizon CartPole (100 demonstrations, 3 seeds) fresh PPO scored 0.13, 1.00, 0.98 on it
   against 1.00, 1.00, 0.04 with the clip (DQN 1.00 on every seed with both), and DQN on fixed-horizon MountainCar
@@ -32,12 +40,17 @@ from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.rewards import TAILS, LearnedReward, transition_rewards
 
 __all__ = [
+    "REWARD_CAP_QUANTILE",
+    "check_cap_quantile",
     "demonstrations_end_by_termination",
     "fit_reward_transform",
     "goal_states",
     "parse_reward_transform",
     "transformed_reward",
 ]
+
+#: The default quantile of a gain reward's values on the demonstrations at which it is capped (see above).
+REWARD_CAP_QUANTILE = 0.9
 
 
 def demonstrations_end_by_termination(demos: DemonstrationBuffer) -> bool:
@@ -50,16 +63,23 @@ def goal_states(demos: DemonstrationBuffer) -> np.ndarray:
     return demos.flat()["next_observations"][demos.traj_ends[demos.traj_terminated] - 1]
 
 
-def fit_reward_transform(raw: LearnedReward, demos: DemonstrationBuffer) -> dict[str, Any]:
-    """``{"shift", "scale", "sign", "low", "high", "tail"}`` for ``raw`` (the untransformed ``w . phi``) from the
-    demonstrations' steps (their next states, for a reward that scores them) and the goal states they end in.
+def fit_reward_transform(
+    raw: LearnedReward, demos: DemonstrationBuffer, cap_quantile: float = REWARD_CAP_QUANTILE
+) -> dict[str, Any]:
+    """``{"shift", "scale", "sign", "low", "high", "tail", "cap_quantile"}`` for ``raw`` (the untransformed
+    ``w . phi``) from the demonstrations' steps (their next states, for a reward that scores them) and the goal
+    states they end in.
 
     :param raw: the reward with ``shift=0, scale=1``
     :param demos: the demonstrations (BatchIRL's training split)
-    :return: JSON-able transform: ``sign`` is ``"cost"`` (<= 0) or ``"gain"`` (>= 0), ``low`` and ``high`` the raw
-        reward's range on the data, ``shift`` and ``scale`` the clipped tail's linear map (``scale`` is also the
-        soft tail's unit), ``tail`` ``"clip"`` (:class:`~sb3_batchirl.rewards.LearnedReward` gives both formulas)
+    :param cap_quantile: a gain's upper clip ``high``, as a quantile of its values on the data (1.0: the largest);
+        a cost's ``high`` is always its largest value
+    :return: JSON-able transform: ``sign`` is ``"cost"`` (<= 0) or ``"gain"`` (>= 0), ``low`` the raw reward's
+        least value on the data and ``high`` its cap, ``shift`` and ``scale`` the clipped tail's linear map
+        (``scale`` is also the soft tail's unit), ``tail`` ``"clip"`` (:class:`~sb3_batchirl.rewards.LearnedReward`
+        gives both formulas), ``cap_quantile`` the quantile ``high`` is (1.0 for a cost)
     """
+    check_cap_quantile(cap_quantile)
     flat = demos.flat()
     obs, actions, landed = flat["observations"], flat["actions"], flat["next_observations"]
     # A chunk at a time: one pass would hold phi(s, a) of every transition (1.8 GB in float32 on 7e6); 64-aligned
@@ -70,18 +90,24 @@ def fit_reward_transform(raw: LearnedReward, demos: DemonstrationBuffer) -> dict
     goals = goal_states(demos)
     if len(goals):  # the goal states the demonstrations end in count as demonstration states (absorbing ones)
         values = np.concatenate([values, raw.all_actions(goals).reshape(-1).astype(np.float64)])
-    scale = max(float(values.max() - values.min()), 1e-8)
     cost = demonstrations_end_by_termination(demos)
-    shift = float(values.max() if cost else values.min())
-    low, high = float(values.min()), float(values.max())
+    quantile = 1.0 if cost else float(cap_quantile)
+    low, high = float(values.min()), float(np.quantile(values, quantile))
     return {
-        "shift": shift,
-        "scale": scale,
+        "shift": high if cost else low,
+        "scale": max(high - low, 1e-8),
         "sign": "cost" if cost else "gain",
         "low": low,
         "high": high,
         "tail": "clip",
+        "cap_quantile": quantile,
     }
+
+
+def check_cap_quantile(value: Any, name: str = "cap_quantile") -> None:
+    """Refuse a cap quantile outside (0, 1], naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.number) or not 0.0 < value <= 1.0:
+        raise ValueError(f"{name} must be a number in (0, 1] (1.0 caps at the data's largest value), got {value!r}")
 
 
 def transformed_reward(raw: LearnedReward, transform: dict[str, Any]) -> LearnedReward:
@@ -112,8 +138,9 @@ def parse_reward_transform(value: Any) -> dict[str, Any] | None:
     """
     if value is None:
         return None
-    keys = {"shift", "scale", "sign"}
-    ok = isinstance(value, dict) and set(value) in (keys, keys | {"low", "high"}, keys | {"low", "high", "tail"})
+    keys, bounds = {"shift", "scale", "sign"}, {"low", "high"}
+    layouts = (keys, keys | bounds, keys | bounds | {"tail"}, keys | bounds | {"tail", "cap_quantile"})
+    ok = isinstance(value, dict) and set(value) in layouts
     names = [k for k in ("shift", "scale", "low", "high") if ok and k in value]
     numbers = ok and all(
         isinstance(value[k], int | float) and not isinstance(value[k], bool) and np.isfinite(value[k]) for k in names
@@ -127,4 +154,5 @@ def parse_reward_transform(value: Any) -> dict[str, Any] | None:
         raise ValueError(f"reward_transform's sign must be 'cost' or 'gain', got {value['sign']!r}")
     if value.get("tail", "clip") not in TAILS:
         raise ValueError(f"reward_transform's tail must be one of {TAILS}, got {value['tail']!r}")
+    check_cap_quantile(value.get("cap_quantile", 1.0), "reward_transform's cap_quantile")
     return dict(value)

@@ -1,0 +1,83 @@
+"""The transform the data call for: a gain is capped at a quantile of its values on the data, a cost is not."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+
+from sb3_batchirl.data.buffer import DemonstrationBuffer
+from sb3_batchirl.features import StateActionFeatures
+from sb3_batchirl.irl.batch_irl import BatchIRL
+from sb3_batchirl.irl.reward_transform import fit_reward_transform, parse_reward_transform, transformed_reward
+from sb3_batchirl.rewards import LearnedReward, transition_rewards
+
+
+def _raw() -> LearnedReward:
+    th.manual_seed(0)
+    layer = th.nn.Sequential(th.nn.Linear(4, 8), th.nn.Tanh())
+    fm = StateActionFeatures(layer, state_dim=8, n_actions=2, state_norm_bound=np.sqrt(8))
+    w = np.random.default_rng(0).normal(size=fm.dim)
+    return LearnedReward(fm, w / np.linalg.norm(w), gym.make("CartPole-v1").observation_space)
+
+
+def _demos(terminated: bool, n_traj: int = 20, length: int = 50) -> DemonstrationBuffer:
+    rng = np.random.default_rng(1)
+    n = n_traj * length
+    ends = np.arange(n) % length == length - 1
+    walks = np.cumsum(rng.normal(scale=0.02, size=(n_traj, length + 1, 4)), axis=1).astype(np.float32)
+    return DemonstrationBuffer(
+        gym.make("CartPole-v1").observation_space,
+        spaces.Discrete(2),
+        observations=walks[:, :-1].reshape(n, 4),
+        actions=rng.integers(0, 2, size=n),
+        next_observations=walks[:, 1:].reshape(n, 4),
+        terminations=ends & terminated,
+        truncations=ends & (not terminated),
+    )
+
+
+def _values(raw: LearnedReward, demos: DemonstrationBuffer) -> np.ndarray:
+    flat = demos.flat()
+    return transition_rewards(raw, flat["observations"], flat["actions"], flat["next_observations"])
+
+
+@pytest.mark.parametrize("quantile", [0.5, 0.9, 1.0])
+def test_a_gain_is_capped_at_the_quantile_of_its_values_on_the_data(quantile: float) -> None:
+    raw, demos = _raw(), _demos(terminated=False)
+    t = fit_reward_transform(raw, demos, cap_quantile=quantile)
+    values = _values(raw, demos).astype(np.float64)
+    assert t["sign"] == "gain" and t["cap_quantile"] == quantile
+    assert t["low"] == pytest.approx(values.min()) and t["high"] == pytest.approx(np.quantile(values, quantile))
+    reward = transformed_reward(raw, t)
+    flat = demos.flat()
+    paid = reward(flat["observations"], flat["actions"], flat["next_observations"]).astype(np.float64)
+    # Every step at or above the cap pays the unit; the rest keep their order, on [0, 1].
+    expected = (np.minimum(values, t["high"]) - t["low"]) / (t["high"] - t["low"])
+    np.testing.assert_allclose(paid, expected, atol=1e-5)
+    assert paid.min() == pytest.approx(0.0, abs=1e-6) and paid.max() == pytest.approx(1.0, abs=1e-5)
+    assert np.mean(paid >= 1.0 - 1e-5) == pytest.approx(1.0 - quantile, abs=0.01)
+
+
+def test_a_cost_keeps_its_largest_value_whatever_the_quantile() -> None:
+    raw, demos = _raw(), _demos(terminated=True)
+    capped, plain = (fit_reward_transform(raw, demos, cap_quantile=q) for q in (0.5, 1.0))
+    assert capped == plain and capped["sign"] == "cost" and capped["cap_quantile"] == 1.0
+    assert capped["shift"] == capped["high"] >= _values(raw, demos).max() - 1e-6  # the goal states count too
+
+
+@pytest.mark.parametrize("bad", [0.0, -0.1, 1.5, float("nan"), "0.9", True])
+def test_a_bad_cap_quantile_is_refused_naming_it(bad: Any) -> None:
+    demos = _demos(terminated=False)
+    with pytest.raises(ValueError, match="reward_cap_quantile must be a number in"):
+        BatchIRL("MlpPolicy", demos, reward_cap_quantile=bad)
+    with pytest.raises(ValueError, match="cap_quantile must be a number in"):
+        fit_reward_transform(_raw(), demos, cap_quantile=bad)
+    saved = {"shift": 0.0, "scale": 1.0, "sign": "gain", "low": 0.0, "high": 1.0, "tail": "clip"}
+    with pytest.raises(ValueError, match="reward_transform's cap_quantile"):
+        parse_reward_transform({**saved, "cap_quantile": bad})
+    assert parse_reward_transform(saved) == saved  # a file from before the cap: capped at the data's largest value
