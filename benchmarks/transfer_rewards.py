@@ -222,10 +222,15 @@ def data_sign(demos: DemonstrationBuffer) -> float:
 
 
 def paper_loop_overrides() -> dict[str, Any]:
-    """``{"contrast": None}`` where BatchIRL has that option, else nothing (its default is then the paper's loop)."""
+    """The paper's loop in BatchIRL's keywords: ``contrast=None`` where BatchIRL has that option, and
+    ``weight_method="max_margin"`` where that is not its default (nothing where the defaults are the paper's)."""
     from sb3_batchirl.irl.batch_irl import BatchIRL
 
-    return {"contrast": None} if "contrast" in inspect.signature(BatchIRL.__init__).parameters else {}
+    params = inspect.signature(BatchIRL.__init__).parameters
+    overrides: dict[str, Any] = {"contrast": None} if "contrast" in params else {}
+    if "weight_method" in params and params["weight_method"].default != "max_margin":
+        overrides["weight_method"] = "max_margin"
+    return overrides
 
 
 def source_config(source: str, overrides: dict[str, Any]) -> dict[str, Any]:

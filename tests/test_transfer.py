@@ -15,6 +15,7 @@ from benchmarks import transfer, transfer_agents, transfer_rewards
 from benchmarks import transfer_plots as results
 from sb3_batchirl.common.kwargs_check import ConfigError
 from sb3_batchirl.data.bundled import load_demonstrations
+from sb3_batchirl.irl.batch_irl import BatchIRL
 from sb3_batchirl.features import StateActionFeatures
 from sb3_batchirl.rewards import LearnedReward, LearnedRewardVecEnvWrapper
 
@@ -283,6 +284,9 @@ def test_source_configs() -> None:
     assert cfg("scirl", overrides) == {"scirl_kwargs": {"l2": 1.0}, "validation_fraction": 0.3, "gamma": 0.9}
     paper = cfg("paper_loop", {**overrides, "weight_method": "discriminator", "contrast_kwargs": {"horizon": 3}})
     assert paper == {**cfg("learned", overrides), **transfer_rewards.paper_loop_overrides()}
+    # The paper's weight step, whatever BatchIRL's default: the contrast-free loop must build
+    assert paper["weight_method"] == "max_margin" and paper["contrast"] is None
+    BatchIRL("MlpPolicy", load_demonstrations("CartPole-v1").subsample(3, seed=0), **paper)
     with pytest.raises(ValueError, match="unknown reward source"):
         cfg("gail", overrides)
 
