@@ -73,13 +73,15 @@ def learn_reward(source: str, buffer: DemonstrationBuffer, seed: int, overrides:
 def reward_table(
     reward: TableReward, mode: str, buffer: DemonstrationBuffer, model: sepsis.SepsisModel, control: str, drop: bool
 ) -> np.ndarray:
-    """(713, 25) ``R(s, 5 f + v)`` of the reward in ``mode`` (statistics from the demonstrations)."""
+    """(713, 25) ``R(s, 5 f + v)`` of the reward in ``mode`` (statistics from the demonstrations); a reward that
+    pays a step for where it leads (BatchIRL's default) is taken in expectation over the known next states."""
     moded, shaped = make_reward(reward, mode, buffer)
     if shaped:
         raise ValueError("a shaped reward needs an online env; choose a mode without 'shaped'")
     obs, n = plan.reward_observations(model, control, drop), N_ACTIONS[control]
-    values = moded(np.repeat(obs, n, axis=0), np.tile(np.arange(n), len(obs)))
-    return values.astype(np.float64).reshape(sepsis.N_PATIENT_STATES, 25)
+    values = moded(np.repeat(obs, n, axis=0), np.tile(np.arange(n), len(obs)))  # each observation as s itself
+    table = values.astype(np.float64).reshape(sepsis.N_PATIENT_STATES, 25)
+    return plan.expected_next_state_reward(model, table, control) if moded.next_state else table
 
 
 def greedy_survival(policy: Any, model: sepsis.SepsisModel, control: str, drop: bool) -> float:

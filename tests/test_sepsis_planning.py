@@ -11,7 +11,9 @@ import pytest
 from sb3_batchirl.envs import sepsis
 from sb3_batchirl.envs.sepsis import N_PATIENT_STATES, SURVIVAL
 from sb3_batchirl.envs.sepsis_planning import (
+    CONTROLS,
     evaluate_reward,
+    expected_next_state_reward,
     joint_action_demonstrations,
     optimal_policy,
     policy_from_actions,
@@ -112,3 +114,25 @@ def test_bad_inputs_raise(model) -> None:
         policy_from_actions(model, np.zeros(N_PATIENT_STATES), "vaso")
     with pytest.raises(ValueError, match="probabilities"):
         survival(model, np.zeros((N_PATIENT_STATES, 25)))
+
+
+@pytest.mark.parametrize("control", CONTROLS)
+def test_a_next_state_reward_is_paid_in_expectation_over_the_known_next_states(model, control: str) -> None:
+    rng = np.random.default_rng(0)
+    constant = expected_next_state_reward(model, np.full((N_PATIENT_STATES, 25), -0.5), control)
+    np.testing.assert_allclose(constant, -0.5, atol=1e-12)  # every step lands somewhere, each paying -0.5
+    scored = rng.normal(size=(N_PATIENT_STATES, 25))
+    table = expected_next_state_reward(model, scored, control)
+    for s, a in ((0, 0), (17, 12), (400, 24)):  # one (s, a) at a time, from the definition
+        v = a % 5
+        paid = 0.0
+        for t in range(N_PATIENT_STATES):
+            p = model.tx_mat[s, a, t]
+            if control == "joint":
+                paid += p * scored[t, a]
+            else:  # the next observation carries the clinicians' fluid at t; the vasopressor bin stays v
+                paid += p * sum(model.clinician_fluid()[t, g] * scored[t, 5 * g + v] for g in range(5))
+        paid += (1.0 - model.tx_mat[s, a, :N_PATIENT_STATES].sum()) * scored[s, a]  # the episode ends: s is paid
+        assert table[s, a] == pytest.approx(paid, abs=1e-10), (s, a)
+    with pytest.raises(ValueError, match="scored must be a finite"):
+        expected_next_state_reward(model, scored[:10], control)

@@ -25,6 +25,7 @@ from sb3_batchirl.envs.sepsis import LEAKY_FEATURES, N_BINS, N_PATIENT_STATES, S
 __all__ = [
     "CONTROLS",
     "evaluate_reward",
+    "expected_next_state_reward",
     "joint_action_demonstrations",
     "optimal_policy",
     "policy_from_actions",
@@ -56,6 +57,31 @@ def reward_observations(model: SepsisModel, control: str, drop_leaky: bool = Fal
         return feats.astype(np.float32)
     fluid = np.tile(np.arange(N_BINS, dtype=np.float64), N_PATIENT_STATES)[:, None]
     return np.concatenate([np.repeat(feats, N_BINS, axis=0), fluid], axis=1).astype(np.float32)
+
+
+def expected_next_state_reward(model: SepsisModel, scored: np.ndarray, control: str) -> np.ndarray:
+    """``R(s, a) = E[r(s, a, s')]`` for a reward that pays a transition for where it leads, from ``scored``, the
+    (713, 25) table of that reward at each observation as the state led to (``scored[s', 5 f + v]``: the
+    observation of ``(s', f)`` under the action ``5 f + v``; ``joint`` ignores ``f`` in the observation).
+
+    A step into a patient state ``s'`` is paid ``scored[s', a]`` (``vaso``: the fluid ``f'`` of that observation is
+    the clinicians', ``f' ~ p_clin(f' | s')``, with the vasopressor bin ``v`` of ``a``). A step that ends the episode
+    (death or survival) is paid for the last patient observation, as the demonstrations, which repeat it as the
+    terminal next observation (:func:`~.sepsis.generate_sepsis_demonstrations`), pay it.
+    """
+    _check_control(control)
+    f = np.asarray(scored, dtype=np.float64)
+    if f.shape != (N_PATIENT_STATES, N_JOINT) or not np.all(np.isfinite(f)):
+        raise ValueError(f"scored must be a finite ({N_PATIENT_STATES}, {N_JOINT}) table, got {f.shape}")
+    move = model.tx_mat[:N_PATIENT_STATES, :, :N_PATIENT_STATES]
+    ends = 1.0 - move.sum(axis=2)  # death, survival (and the absorbing state, never entered from a patient)
+    if control == "joint":
+        landed = np.einsum("sat,ta->sa", move, f)
+    else:  # a in 5 f + v: the next observation carries the clinicians' next fluid, the action's v is kept
+        fluid = model.clinician_fluid()[:N_PATIENT_STATES]  # (713, 5) p_clin(f' | s')
+        by_vaso = np.einsum("tf,tfv->tv", fluid, f.reshape(N_PATIENT_STATES, N_BINS, N_BINS))  # (713, 5)
+        landed = np.einsum("sat,ta->sa", move, np.tile(by_vaso, (1, N_BINS)))
+    return landed + ends * f
 
 
 def joint_action_demonstrations(buffer: DemonstrationBuffer) -> DemonstrationBuffer:
