@@ -15,8 +15,8 @@ from benchmarks import transfer, transfer_agents, transfer_rewards
 from benchmarks import transfer_plots as results
 from sb3_batchirl.common.kwargs_check import ConfigError
 from sb3_batchirl.data.bundled import load_demonstrations
-from sb3_batchirl.irl.batch_irl import BatchIRL
 from sb3_batchirl.features import StateActionFeatures
+from sb3_batchirl.irl.batch_irl import BatchIRL
 from sb3_batchirl.rewards import LearnedReward, LearnedRewardVecEnvWrapper
 
 th.set_num_threads(1)  # the machine's cores are shared

@@ -15,11 +15,12 @@ information the data hold, so it is taken from them:
   fell (agent seeds 2-5: 0.04, 0.53, 0.14, 1.00 with the cap at the largest value; 1.00, 1.00, -0.01, 1.00 at the
   0.9 quantile), while DQN, which climbs a flat top less reliably, lost one seed of three. A **cost** keeps its
   largest value: its best states are the goals the demonstrations end in, and a flat top short of them is a
-  plateau to wait on (DQN on fixed-horizon MountainCar, seed 0: 0.00 with the 0.9 cap, 0.75 without). A soft tail below the data's least value
-  (``tail="soft"``, :class:`~sb3_batchirl.rewards.LearnedReward`), which keeps sloping back to the data, is there
-  to choose: on fixed-horizon CartPole (100 demonstrations, 3 seeds) fresh PPO scored 0.13, 1.00, 0.98 on it
-  against 1.00, 1.00, 0.04 with the clip (DQN 1.00 on every seed with both), and DQN on fixed-horizon MountainCar
-  (seed 0) scored 0.17 on it against about 0.76 with the clip;
+  plateau to wait on (DQN on fixed-horizon MountainCar, seed 0: 0.00 with the 0.9 cap, 0.75 without). A soft
+  tail below the data's least value (``tail="soft"``, :class:`~sb3_batchirl.rewards.LearnedReward`), which keeps
+  sloping back to the data, is there to choose: measured before the gain's cap on fixed-horizon CartPole (100
+  demonstrations, 3 seeds), fresh PPO scored 0.13, 1.00, 0.98 on it against 1.00, 1.00, 0.04 with the clip (DQN
+  1.00 on every seed with both), and DQN on fixed-horizon MountainCar (seed 0) scored 0.17 on it against about
+  0.76 with the clip;
 * **scale**: divide by the reward's range on the demonstrations, so that it spans exactly one unit there, [0, 1]
   or [-1, 0] after the sign rule: the size of the classic tasks' own per-step rewards, which agents' default
   hyperparameters are tuned to (a std-scaled reward sat some 10 units above 0 on CartPole, in Q-values of 1000);
