@@ -138,11 +138,16 @@ def dsfn_intervals(g: ModuleType) -> Blocks:
         cases.append([env, n, seed.removeprefix("seed"), len(d["rows"]), f"{min(support):.3f}", f"{max(support):.3f}"])
     pooled = s["coverage_pooled"]
     at100 = [t for key, v in s["kendall_tau"].items() if key.endswith("/100") for t in v]
+    per_task = ", ".join(
+        f"{key.removesuffix('/100')} {sum(v) / len(v):.2f}"
+        for key, v in sorted(s["kendall_tau"].items())
+        if key.endswith("/100")
+    )
     bar = (
         f"- Coverage >= 85% pooled: {100 * pooled:.0f}% over {len(s['cases'])} cases: "
         f"{'holds' if pooled >= 0.85 else 'fails'}.\n"
-        f"- Kendall tau >= 0.8 at 100 demonstrations: {', '.join(f'{t:.2f}' for t in at100)}: "
-        f"{'holds' if at100 and min(at100) >= 0.8 else 'fails'}."
+        f"- Kendall tau >= 0.8 at 100 demonstrations, in every case: {', '.join(f'{t:.2f}' for t in at100)}: "
+        f"{'holds' if at100 and min(at100) >= 0.8 else 'fails'}. Per task, the mean over its seeds: {per_task}."
     )
     accuracy = (
         f"DSFN's largest relative error on the expert is {g._pct(s['expert_rel_err_max'])}; on the "
@@ -243,10 +248,16 @@ def sepsis_reward(g: ModuleType) -> Blocks:
     }
 
 
+_BASELINES = ("paper_loop", "lstd_mu", "scirl", "red", "bc")
+
+
 def _fixed_horizon_line(target: str, agent: str, rows: dict[str, dict[str, Any]]) -> str:
-    """One bar line: the learned reward against the true reward and the sign-only control, for one target/agent."""
+    """One bar line for one target and agent at 100 demonstrations: the learned reward against the true reward
+    (within 0.05, and >= 0.9 on CartPole and Acrobot; on a changed-dynamics variant within 0.1 and above the copied
+    TRIL policy), the sign-only control (<= 0.2) and every baseline reward that was run."""
     task = target.removeprefix("sb3_batchirl/FixedHorizon")
-    true, sign, learned = rows.get("true"), rows.get("sign"), rows.get("learned")
+    variant = task not in ("CartPole-v1", "MountainCar-v0", "Acrobot-v1")
+    true, sign, learned, copied = (rows.get(k) for k in ("true", "sign", "learned", "copied"))
     parts = [f"- {task}, {agent.upper()}:"]
     if learned is not None:
         demo, rand = learned["reward_demo"], learned["reward_random"]
@@ -257,26 +268,44 @@ def _fixed_horizon_line(target: str, agent: str, rows: dict[str, dict[str, Any]]
     if true is not None:
         parts.append(f"true reward {true['score']:.3f} over {true['seeds']}")
         if learned is not None:
-            gap = true["score"] - learned["score"]
-            parts.append(f"gap {gap:+.3f}: {'holds' if gap <= 0.05 else 'fails'} (bar: within 0.05)")
-    if learned is not None and task.startswith(("CartPole", "Acrobot")):
+            gap, tol = true["score"] - learned["score"], 0.1 if variant else 0.05
+            parts.append(f"gap {gap:+.3f}: {'holds' if gap <= tol else 'fails'} (bar: within {tol})")
+    if learned is not None and copied is not None:
+        above = learned["score"] > copied["score"]
+        parts.append(f"copied TRIL policy {copied['score']:.3f}: {'above' if above else 'not above'} it")
+    if learned is not None and not variant and task.startswith(("CartPole", "Acrobot")):
         parts.append(f">= 0.9: {'holds' if learned['score'] >= 0.9 else 'fails'}")
     if sign is not None:
         within = "<=" if sign["score"] <= 0.2 else ">"
         parts.append(f"sign-only control {sign['score']:.3f} over {sign['seeds']} ({within} 0.2)")
+    ran = [b for b in _BASELINES if b in rows]
+    if ran and learned is not None:
+        beaten = [b for b in ran if learned["score"] > rows[b]["score"]]
+        scores = ", ".join(f"{b} {rows[b]['score']:.3f}" for b in ran)
+        parts.append(f"baselines {scores}: above {len(beaten)} of {len(ran)}")
     return parts[0] + " " + "; ".join(parts[1:]) + "."
 
 
 def transfer_fixed_horizon(g: ModuleType) -> Blocks:
     """Agents trained without early ends, scored by the original task's true return: each target and agent's learned
-    reward (the default's ``learned_reward``, mode ``state_action``) against its true reward and sign control."""
+    reward (the default's ``learned_reward``, mode ``state_action``, 100 demonstrations) against its true reward, its
+    sign control, the copied TRIL policy and the baseline rewards."""
     summary = g._load("transfer_fixed_horizon/summary.json")["summary"]
     groups: dict[tuple[str, str], dict[str, dict[str, Any]]] = {}
+    copied: dict[str, dict[str, dict[str, Any]]] = {}
     for row in summary:
         if row["condition"] == "learned" and row["reward_mode"] != "state_action":
             continue  # other modes of the learned reward stay in the table only
+        if row["condition"] != "true" and row["n_demos"] != 100:
+            continue  # the bar is at 100 demonstrations; 10 stay in the table
+        if row["condition"] == "copied":  # the copied policy needs no agent: every agent's line compares with it
+            copied.setdefault(row["target"], {}).update({row["agent"]: row})
+            continue
         groups.setdefault((row["target"], row["agent"]), {})[row["condition"]] = row
-    bar = "\n".join(_fixed_horizon_line(t, a, rows) for (t, a), rows in sorted(groups.items()))
+    for (target, _), rows in groups.items():
+        if "tril" in copied.get(target, {}):
+            rows["copied"] = copied[target]["tril"]
+    bar = "\n".join(_fixed_horizon_line(t, a, rows) for (t, a), rows in sorted(groups.items()) if "learned" in rows)
     return {
         "bar": bar,
         "table": g._md_table("transfer_fixed_horizon/table.md"),
