@@ -231,7 +231,8 @@ def sepsis_reward(g: ModuleType) -> Blocks:
     facts = "\n".join(
         f"- {c} ({'all 25 actions' if c == 'joint' else 'the paper 5'}): the `R_w`-optimal policy survives "
         f"{r['optimal_survival']:.3f}, against the clinicians' {clin:.3f} and random's {random[c]:.3f}"
-        f"; `R_w` per step: clinicians {r['R_per_step_clinicians']:.3f}, random {r['R_per_step_random']:.3f}."
+        f"; `R_w` per step: clinicians {r['R_per_step_clinicians']:.4f}, random {r['R_per_step_random']:.4f} "
+        f"(discounted from `d_0`: {r['R_clinicians']:.3f} and {r['R_random']:.3f})."
         for c, r in sorted(learned.items())
     )
     settings = (
