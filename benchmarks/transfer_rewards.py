@@ -222,15 +222,8 @@ def data_sign(demos: DemonstrationBuffer) -> float:
 
 
 def paper_loop_overrides() -> dict[str, Any]:
-    """The paper's loop in BatchIRL's keywords: ``contrast=None`` where BatchIRL has that option, and
-    ``weight_method="max_margin"`` where that is not its default (nothing where the defaults are the paper's)."""
-    from sb3_batchirl.irl.batch_irl import BatchIRL
-
-    params = inspect.signature(BatchIRL.__init__).parameters
-    overrides: dict[str, Any] = {"contrast": None} if "contrast" in params else {}
-    if "weight_method" in params and params["weight_method"].default != "max_margin":
-        overrides["weight_method"] = "max_margin"
-    return overrides
+    """The paper's loop in BatchIRL's keywords: no contrast, the max-margin QP."""
+    return {"contrast": None, "weight_method": "max_margin"}
 
 
 def source_config(source: str, overrides: dict[str, Any]) -> dict[str, Any]:
