@@ -25,23 +25,19 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.common.utils import configure_logger
 
-from sb3_batchirl.base_class import OfflineLearnMixin, check_discrete_actions, decode_policy_kwargs
+from sb3_batchirl.base_class import check_discrete_actions, decode_policy_kwargs
 from sb3_batchirl.common import progress
-from sb3_batchirl.common.policies import action_probabilities
-from sb3_batchirl.common.save_util import ModelFileError
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.data.validation import check_splittable
-from sb3_batchirl.dsfn.result import DSFNResult
-from sb3_batchirl.features import StateActionFeatures
 from sb3_batchirl.features.handmade import check_handmade_env
 from sb3_batchirl.irl import checkpoint as ckpt
 from sb3_batchirl.irl import contrast as ctr
-from sb3_batchirl.irl.discriminator import weight_step_inputs
 from sb3_batchirl.irl.estimators import ESTIMATORS, FEATURES, make_estimator, make_feature_map, resolve_demonstrations
 from sb3_batchirl.irl.feature_expectations import expert_feature_expectations
-from sb3_batchirl.irl.max_margin import MarginSolution, weight_step
-from sb3_batchirl.irl.model_file import BATCHIRL_FILE_VERSION, model_file_header, model_file_tensors, restore_model_file
-from sb3_batchirl.irl.records import IRLIteration, distance
+from sb3_batchirl.irl.iteration_steps import IterationSteps
+from sb3_batchirl.irl.model_file import BATCHIRL_FILE_VERSION
+from sb3_batchirl.irl.model_io import BatchIRLFiles
+from sb3_batchirl.irl.records import IRLIteration
 from sb3_batchirl.irl.reward_properties import LearnedRewardProperties
 from sb3_batchirl.irl.reward_transform import REWARD_CAP_QUANTILE, check_cap_quantile, fit_reward_transform
 from sb3_batchirl.irl.run_state import BatchIRLRunState
@@ -52,7 +48,6 @@ from sb3_batchirl.tril.tril import TRIL
 
 SelfBatchIRL = TypeVar("SelfBatchIRL", bound="BatchIRL")
 WEIGHT_METHODS = ("max_margin", "projection", "discriminator")
-_ESTIMATOR_NAMES = {"dsfn": "DSFN", "lstd_mu": "LSTD-mu"}  # component names in NaN/inf errors
 
 
 def _check_choices_and_tolerances(
@@ -75,7 +70,7 @@ def _check_choices_and_tolerances(
             raise ValueError(f"{name} must be >= 0, got {value}")
 
 
-class BatchIRL(LearnedRewardProperties, OfflineLearnMixin, BaseAlgorithm):
+class BatchIRL(LearnedRewardProperties, IterationSteps, BatchIRLFiles, BaseAlgorithm):
     """Truly batch apprenticeship learning: a reward ``R_w = w . phi(s, a)`` and its policy, from demonstrations only.
 
     Paper: Lee, Srinivasan & Doshi-Velez, "Truly Batch Apprenticeship Learning with Deep Successor Features",
@@ -400,100 +395,6 @@ class BatchIRL(LearnedRewardProperties, OfflineLearnMixin, BaseAlgorithm):
             }
         )
 
-    def _contrast_step(
-        self, train: DemonstrationBuffer, val: DemonstrationBuffer, fm: StateActionFeatures
-    ) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """Roll the contrast policies out in a fitted ensemble: the QP's rows or the discriminator's ``w``.
-
-        Private generators only (the global RNGs are untouched), so a resumed run rebuilds exactly this."""
-        if self.contrast is None:
-            self.contrast_rollouts = []
-            return None, None
-        assert self.tril is not None
-        with ckpt.guard(0, "contrast", self._writer):
-            gaps, w, self.contrast_rollouts, basis = weight_step_inputs(
-                self.contrast,
-                self.contrast_kwargs,
-                self.weight_method,
-                train,
-                val,
-                self.tril.policy,
-                fm,
-                self.gamma,
-                self.seed,
-            )
-        self.run_state.reward_features = None if basis is None or basis is fm else basis.to(self.device)
-        return gaps, w
-
-    def _weights(self) -> MarginSolution:
-        assert self.mu_expert is not None
-        return weight_step(
-            self.weight_method,
-            self.mu_expert,
-            np.array([row.mu for row in self.history]),
-            self._contrast_gaps,
-            self._discriminator_w,
-            own_basis=self.run_state.reward_features is not None,
-        )
-
-    def _evaluate_policy(self, i: int, policy: Any, began: float) -> IRLIteration:
-        estimator, val = self.run_state.estimator, self.run_state.val
-        assert estimator is not None and val is not None and self.mu_expert is not None  # set by _run
-        with ckpt.guard(i, _ESTIMATOR_NAMES.get(self.estimator, self.estimator), self._writer):
-            name, budget = f"iteration {i}: mu^pi ({self.estimator})", getattr(estimator, "max_steps", None)
-            with progress.stage(name, budget, optimizer=getattr(estimator, "optimizer", None)):
-                result = estimator.evaluate(policy, warm_start=True)
-            mu = np.asarray(result.mu, dtype=np.float64)
-            td_error = result.val_td_error  # NaN once the DSFN loss has diverged; None for LSTD-mu
-            if not (np.all(np.isfinite(mu)) and np.isfinite(0.0 if td_error is None else td_error)):
-                raise FloatingPointError(f"the {self.estimator} estimate of mu is NaN/inf (TD error {td_error})")
-        flat = val.flat()
-        probs = action_probabilities(policy, flat["observations"], val.n_actions)
-        accuracy = float(np.mean(probs.argmax(axis=1) == flat["actions"]))
-        extra: dict[str, Any] = {} if td_error is None else {"val_td_error": float(td_error)}
-        extra["off_support_mass"] = float(result.off_support_mass)
-        if isinstance(result, DSFNResult):  # its support and nominal-90% interval (see sb3_batchirl.dsfn.intervals)
-            extra["support"] = result.support
-            extra["mu_low_90"], extra["mu_high_90"] = (bound.tolist() for bound in result.interval(0.9))
-        return IRLIteration(
-            iteration=i,
-            policy="TRIL" if i == 0 else "OfflineDDQN",
-            mu=mu.tolist(),
-            distance=distance(self.mu_expert, mu),
-            val_accuracy=accuracy,
-            estimator_steps=int(result.n_steps),
-            seconds=time.perf_counter() - began,
-            extra=extra,
-        )
-
-    def _record(self, row: IRLIteration) -> None:
-        self.history.append(row)
-        for key in ("distance", "val_accuracy", "margin"):
-            value = getattr(row, key)
-            if value is not None:
-                self.logger.record(f"irl/{key}", value)
-        self.logger.record("irl/iteration", row.iteration)
-        self.logger.record("time/iteration_seconds", row.seconds)
-        if self.verbose >= 1:
-            margin = "" if row.margin is None else f" margin {row.margin:.4f} ({row.qp_status})"
-            support = row.extra.get("support")
-            on_data = "" if support is None else f", DSFN support {support:.2f}"
-            print(
-                f"IRL iteration {row.iteration} [{row.policy}]: ||mu_E - mu|| {row.distance:.4f}, "
-                f"val accuracy {row.val_accuracy:.3f}{margin}{on_data}, {row.seconds:.1f}s"
-            )
-
-    def _should_stop(self) -> bool:
-        last = self.history[-1]
-        if last.distance < self.epsilon or 1.0 - last.val_accuracy < self.delta:
-            return True
-        if last.qp_status in ("infeasible", "degenerate"):
-            return True  # mu_E lies in the hull of the policies found: max-margin has converged
-        if self.accuracy_change_tol > 0 and len(self.history) >= 3:  # two IRL policies to compare
-            before = max(self.history[-2].val_accuracy, 1e-12)
-            return abs(last.val_accuracy - before) / before < self.accuracy_change_tol
-        return False
-
     def _select_best(self) -> None:
         """Ship the best policy by validation accuracy, TRIL's ``pi_0`` included (chosen only when strictly
         better, so BatchIRL never ships a policy its own criterion ranks below TRIL's), and fit the reward's
@@ -509,63 +410,3 @@ class BatchIRL(LearnedRewardProperties, OfflineLearnMixin, BaseAlgorithm):
         self.reward_transform = fit_reward_transform(
             self.learned_reward_raw, self.run_state.train, self.reward_cap_quantile
         )
-
-    # ----- files ----------------------------------------------------------------------------------
-    def _run_config(self) -> dict[str, Any]:
-        """What a model resuming this run from a checkpoint must match."""
-        return ckpt.run_config(
-            self._hyperparameters(),
-            self._policy_name(),
-            self.policy_kwargs,
-            self.device,
-            self.observation_space,
-            self.action_space,
-        )
-
-    def _hyperparameters(self) -> dict[str, Any]:
-        names = (
-            "n_trajectories",
-            "validation_fraction",
-            "gamma",
-            "n_iterations",
-            "epsilon",
-            "delta",
-            "accuracy_change_tol",
-            "weight_method",
-            "contrast",
-            "contrast_kwargs",
-            "reward_cap_quantile",
-            "estimator",
-            "features",
-            "solver_steps",
-            "tril_kwargs",
-            "estimator_kwargs",
-            "solver_kwargs",
-            "tensorboard_log",
-            "verbose",
-            "seed",
-        )
-        hyper = {name: getattr(self, name) for name in names}
-        hyper["contrast"] = ctr.contrast_names(self.contrast)  # a user policy is saved by name only
-        return hyper
-
-    def _extra_header(self) -> dict[str, Any]:
-        return model_file_header(
-            self.run_state, None if self.buffer is None else self.buffer.env_id, self.reward_transform
-        )
-
-    def _extra_tensor_state(self) -> dict[str, Any]:
-        return model_file_tensors(self.run_state)
-
-    def _restore_state(self, header: dict[str, Any], tensors: dict[str, Any], path: Any) -> None:
-        with ckpt.bad_file_errors(str(path), "inconsistent BatchIRL file"):  # crafted JSON: a bad file, not a crash
-            version = header.get("batchirl_version", 1)
-            if not isinstance(version, int) or isinstance(version, bool) or version > BATCHIRL_FILE_VERSION:
-                raise ModelFileError(
-                    f"{path}: BatchIRL file v{version!r} is newer than this sb3_batchirl reads; upgrade"
-                )
-            if "contrast" not in header["hyperparameters"]:  # v1 files were trained by the paper's loop
-                self.contrast, self.contrast_kwargs = None, {}
-            super()._restore_state(header, tensors, path)
-            restore_model_file(self, header, tensors, str(path))
-            self._file_version = version

@@ -23,7 +23,7 @@ from sb3_batchirl.irl.run_state import BatchIRLRunState
 from sb3_batchirl.tril.tril import TRIL
 
 if TYPE_CHECKING:
-    from sb3_batchirl.irl.batch_irl import BatchIRL
+    from sb3_batchirl.irl.model_io import BatchIRLFiles
 
 __all__ = ["BATCHIRL_FILE_VERSION", "model_file_header", "model_file_tensors", "restore_model_file"]
 
@@ -63,7 +63,7 @@ def model_file_tensors(run: BatchIRLRunState) -> dict[str, Any]:
     return tensors
 
 
-def restore_model_file(model: BatchIRL, header: dict[str, Any], tensors: dict[str, Any], source: str) -> None:
+def restore_model_file(model: BatchIRLFiles, header: dict[str, Any], tensors: dict[str, Any], source: str) -> None:
     """Put what ``BatchIRL.save`` adds to a model file into ``model.run_state``, checked.
 
     Wrap the call in :func:`~sb3_batchirl.irl.checkpoint.bad_file_errors`: a misfit raises ``ValueError``,
