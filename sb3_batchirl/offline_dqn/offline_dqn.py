@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import math
 import os
-import warnings
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -25,10 +24,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import LinearSchedule, configure_logger
-from torch.nn import functional
 
 from sb3_batchirl.base_class import (
-    OfflineLearnMixin,
     as_demonstration_buffer,
     check_discrete_actions,
     decode_policy_kwargs,
@@ -37,8 +34,10 @@ from sb3_batchirl.base_class import (
 from sb3_batchirl.common.training import PatienceStopper, clip_grad_norm, torch_cpu_threads
 from sb3_batchirl.common.type_aliases import RewardFn
 from sb3_batchirl.data.buffer import DemonstrationBuffer
+from sb3_batchirl.offline_dqn.acting import GreedyActing
+from sb3_batchirl.offline_dqn.files import OfflineDDQNFiles
 from sb3_batchirl.offline_dqn.losses import DoubleDQNLoss
-from sb3_batchirl.offline_dqn.policies import DEFAULT_BCQ_THRESHOLD, OfflineQPolicy, raw_obs_to_flat
+from sb3_batchirl.offline_dqn.policies import DEFAULT_BCQ_THRESHOLD, OfflineQPolicy
 
 SelfOfflineDDQN = TypeVar("SelfOfflineDDQN", bound="OfflineDDQN")
 BEHAVIOURS = ("bcq", "cql", "none")
@@ -58,7 +57,7 @@ MAX_BEHAVIOUR_BATCH_FACTOR = 8
 _CHUNK_BYTES = 64 * 2**20  # pre-gathered minibatches of one train() call stay under this
 
 
-class OfflineDDQN(OfflineLearnMixin, DQN):
+class OfflineDDQN(GreedyActing, OfflineDDQNFiles, DQN):
     """Offline Double DQN (van Hasselt et al. 2016, https://arxiv.org/abs/1509.06461) on a fixed buffer, with
     discrete BCQ (Fujimoto et al. 2019, https://arxiv.org/abs/1910.01708) or CQL (Kumar et al. 2020,
     https://arxiv.org/abs/2006.04779) against extrapolation error. Never steps an env; exploration is 0.
@@ -429,109 +428,3 @@ class OfflineDDQN(OfflineLearnMixin, DQN):
         self.policy.set_training_mode(False)
         with th.no_grad():
             return float((self.policy.greedy_actions(obs) != actions).float().mean())
-
-    # ----- acting -------------------------------------------------------------------------------
-    def _flat_obs(self, observation: Any) -> tuple[th.Tensor, bool]:
-        return raw_obs_to_flat(observation, self.observation_space, self.device, "OfflineDDQN")
-
-    def predict(
-        self,
-        observation: np.ndarray | dict[str, np.ndarray],
-        state: tuple[np.ndarray, ...] | None = None,
-        episode_start: np.ndarray | None = None,
-        deterministic: bool = True,
-    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
-        """Greedy action(s) among the BCQ-allowed ones (``deterministic`` is ignored: exploration is 0)."""
-        flat, batched = self._flat_obs(observation)
-        self.policy.set_training_mode(False)
-        with th.no_grad():
-            actions = self.policy.greedy_actions(flat).cpu().numpy()
-        return (actions if batched else actions[0]), state
-
-    def q_values(self, observation: np.ndarray) -> np.ndarray:
-        """(B, A) Q-values of raw observations (a single observation gives B = 1)."""
-        flat, _ = self._flat_obs(observation)
-        with th.no_grad():
-            return self.q_net(flat).cpu().numpy()
-
-    def allowed_actions(self, observation: np.ndarray) -> np.ndarray:
-        """(B, A) bool: actions in the BCQ support (all True unless ``behaviour="bcq"``)."""
-        flat, _ = self._flat_obs(observation)
-        with th.no_grad():
-            mask = self.policy.allowed_actions(flat)
-        return np.ones((len(flat), self.policy.n_actions), dtype=bool) if mask is None else mask.cpu().numpy()
-
-    def action_probabilities(self, observation: np.ndarray) -> np.ndarray:
-        """(B, A) one-hot greedy policy (BCQ mask respected), e.g. for DSFN's ``E_{a'~pi(s')}``."""
-        flat, _ = self._flat_obs(observation)
-        with th.no_grad():
-            greedy = self.policy.greedy_actions(flat)
-        return functional.one_hot(greedy, self.policy.n_actions).float().cpu().numpy()
-
-    # ----- saving -------------------------------------------------------------------------------
-    def _hyperparameters(self) -> dict[str, Any]:
-        lr = self.learning_rate
-        if callable(lr):
-            lr = float(self.lr_schedule(self._current_progress_remaining))
-            warnings.warn(f"learning_rate schedule saved as its current value {lr}", stacklevel=3)
-        names = (
-            "batch_size",
-            "gamma",
-            "tau",
-            "target_update_interval",
-            "max_grad_norm",
-            "behaviour",
-            "bcq_threshold",
-            "behaviour_steps",
-            "cql_alpha",
-            "validation_interval",
-            "patience",
-            "min_delta",
-            "cpu_threads",
-            "tensorboard_log",
-            "verbose",
-            "seed",
-        )
-        return {"learning_rate": float(lr), **{name: getattr(self, name) for name in names}}
-
-    def _extra_tensor_state(self) -> dict[str, Any]:
-        return {"rng": {"minibatch": self._generator.get_state(), "device_type": self._generator.device.type}}
-
-    def _restore_extra_state(self, tensors: dict[str, Any]) -> None:
-        rng = tensors.get("rng", {})
-        if rng.get("device_type") == self._generator.device.type:  # a CPU state cannot seed a CUDA generator
-            self._generator.set_state(rng["minibatch"].cpu())
-
-    def training_state(self) -> dict[str, Any]:
-        """What a warm-started ``learn(..., reset_num_timesteps=False)`` depends on besides data and reward, as
-        tensor state for a checkpoint: networks, optimizer, minibatch generator and step counters."""
-        counters = {
-            "num_timesteps": int(self.num_timesteps),
-            "n_updates": int(self._n_updates),
-            "progress_remaining": float(self._current_progress_remaining),
-        }
-        return {
-            "policy": self.policy.state_dict(),
-            "optimizer": self.policy.optimizer.state_dict(),
-            **self._extra_tensor_state(),
-            **counters,
-        }
-
-    def load_training_state(self, state: dict[str, Any]) -> None:
-        """Continue from :meth:`training_state` output of a model with the same spaces and hyperparameters.
-
-        :raises ValueError: if it comes from another device type (a CUDA generator state cannot seed a CPU one)
-        """
-        if state["rng"]["device_type"] != self._generator.device.type:
-            raise ValueError(f"the OfflineDDQN state was saved on {state['rng']['device_type']}, not this device")
-        self.policy.load_state_dict(state["policy"])
-        self.policy.optimizer.load_state_dict(state["optimizer"])
-        self._data = None  # its BCQ mask came from the behaviour network just replaced
-        self._restore_extra_state(state)
-        self.num_timesteps = int(state["num_timesteps"])
-        self._n_updates = int(state["n_updates"])
-        self._current_progress_remaining = float(state["progress_remaining"])
-
-    def _excluded_save_params(self) -> list[str]:
-        own = "buffer validation_buffer reward_fn _data _val_data _generator _online_params _target_params _trainable"
-        return [*super()._excluded_save_params(), *own.split(), "_train_callback", "_env_stub"]
