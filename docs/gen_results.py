@@ -90,29 +90,53 @@ def _pct(x: float) -> str:
 
 
 def quality() -> Blocks:
-    """BatchIRL and TRIL scores over seeds, and DSFN's error against Monte-Carlo ground truth."""
+    """BatchIRL and TRIL scores over seeds, and, where the runs checked it, DSFN's error against Monte Carlo."""
     data = _load("quality.json")
+    checked = all("dsfn_expert_max" in s for s in data["summary"])
+    header = ["env", "trajectories", "BatchIRL", "TRIL", "BatchIRL - TRIL", "seconds per run"]
+    if checked:
+        header += ["DSFN error, expert", "DSFN error, worst of pi_0 and iterates"]
     rows = []
     for s in sorted(data["summary"], key=lambda s: (s["env"], -s["n_trajectories"])):
-        rows.append(
-            [
-                s["env"],
-                s["n_trajectories"],
-                _pm(s["score_batchirl"], s["score_batchirl_se"]),
-                _pm(s["score_tril"], s["score_tril_se"]),
-                f"{s['seconds']:.0f}",
-                _pct(s["dsfn_expert_max"]),
-                _pct(s["dsfn_policies_max"]),
-            ]
-        )
-    header = ["env", "trajectories", "BatchIRL", "TRIL", "seconds per run", "DSFN error, expert"]
-    header.append("DSFN error, worst of pi_0 and iterates")
-    # Per env, how many of pi_0 and the iterates DSFN estimates within 10 % (10 trajectories).
+        row = [
+            s["env"],
+            s["n_trajectories"],
+            _pm(s["score_batchirl"], s["score_batchirl_se"]),
+            _pm(s["score_tril"], s["score_tril_se"]),
+            f"{s['score_batchirl'] - s['score_tril']:+.3f}",
+            f"{s['seconds']:.0f}",
+        ]
+        if checked:
+            row += [_pct(s["dsfn_expert_max"]), _pct(s["dsfn_policies_max"])]
+        rows.append(row)
+    seeds = sorted({r["seed"] for r in data["runs"]})
+    worst = min(s["score_batchirl"] - s["score_tril"] for s in data["summary"])
+    return {
+        "table": _table(header, rows),
+        "within": _quality_dsfn_within(data["runs"]) if checked else _QUALITY_UNCHECKED,
+        "settings": (
+            f"Seeds {', '.join(map(str, seeds))}; {len(data['runs'])} runs, default config. The smallest "
+            f"BatchIRL - TRIL over the cells is {worst:+.3f} (bar: >= -0.02)."
+        ),
+        "files": _files("quality.json"),
+        "versions": _versions(None),
+    }
+
+
+_QUALITY_UNCHECKED = (
+    "These runs were made with `--no-dsfn-check`, so this page has no DSFN errors. DSFN against Monte Carlo at the "
+    "default configuration (the expert, `pi_0`, every iterate, the expert with random actions and uniform random, "
+    "for 30 models) is on [the DSFN intervals page](dsfn_intervals.md)."
+)
+
+
+def _quality_dsfn_within(runs: list[dict[str, Any]]) -> str:
+    """Per env, how many of pi_0 and the iterates DSFN estimates within 10 % (10 trajectories)."""
     within = []
-    for env in sorted({r["env"] for r in data["runs"]}):
+    for env in sorted({r["env"] for r in runs}):
         errs = [
             e
-            for r in data["runs"]
+            for r in runs
             if r["env"] == env and r["n_trajectories"] == 10
             for k, e in r["dsfn_rel_error"].items()
             if k != "expert"
@@ -120,14 +144,7 @@ def quality() -> Blocks:
         if errs:
             share = sum(e <= 0.1 for e in errs) / len(errs)
             within.append([env, len(errs), f"{100 * share:.0f}%", _pct(statistics.median(errs)), _pct(max(errs))])
-    seeds = sorted({r["seed"] for r in data["runs"]})
-    return {
-        "table": _table(header, rows),
-        "within": _table(["env", "policies", "within 10%", "median error", "worst error"], within),
-        "settings": f"Seeds {', '.join(map(str, seeds))}; {len(data['runs'])} runs, default config.",
-        "files": _files("quality.json"),
-        "versions": _versions(None),
-    }
+    return _table(["env", "policies", "within 10%", "median error", "worst error"], within)
 
 
 def speed() -> Blocks:
