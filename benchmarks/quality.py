@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -155,7 +156,8 @@ def main(argv: list[str] | None = None) -> None:
     print_table(summary)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"summary": summary, "runs": rows, "argv": argv}, indent=1) + "\n")
+    given = sys.argv[1:] if argv is None else argv
+    out.write_text(json.dumps({"summary": summary, "runs": rows, "argv": given}, indent=1) + "\n")
     print(f"wrote {out}")
 
 
