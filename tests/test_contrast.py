@@ -249,6 +249,44 @@ def test_the_quadratic_discriminator_peaks_where_the_expert_is() -> None:
     assert centre > left and centre > right and accuracy > 0.7
 
 
+@pytest.mark.parametrize("n_actions", [2, 5])
+def test_a_state_discriminator_fits_each_state_once(n_actions: int) -> None:
+    """On a state basis every state meets every action at an equal share, so one row per state gives the same
+    weights (the action columns none) as the n_actions rows per state it replaces, goals and background included."""
+    rng = np.random.default_rng(1)
+    n = 300
+    walk = np.cumsum(rng.normal(0.0, 0.1, size=(10, 31, 2)), axis=1).astype(np.float32)
+    obs, nxt = walk[:, :-1].reshape(n, 2), walk[:, 1:].reshape(n, 2)
+    ends = np.zeros(n, dtype=bool)
+    ends[29::30] = True  # ten trajectories of 30 steps ending at a goal: absorbing states on the expert's side
+    demos = DemonstrationBuffer(
+        spaces.Box(-10.0, 10.0, (2,), dtype=np.float32),
+        spaces.Discrete(n_actions),
+        observations=obs,
+        actions=rng.integers(n_actions, size=n),
+        next_observations=nxt,
+        terminations=ends,
+        truncations=np.zeros(n, dtype=bool),
+    )
+    roll = ctr.ContrastRollouts(
+        "random",
+        rng.normal(0.2, 1.0, size=(n, 2)).astype(np.float32),
+        rng.integers(n_actions, size=n),
+        rng.integers(n_actions, size=n),
+        rng.integers(3, size=n),
+        np.zeros(n, dtype=np.int64),
+        0.0,
+    )
+    fm = quadratic_feature_map(obs, n_actions)
+    background = (rng.normal(0.0, 2.0, size=(100, 2)).astype(np.float32), 0.3)
+    kwargs: dict[str, Any] = dict(l2=1e-3, gamma=0.9, states_only=True, background=background)
+    w_once, acc_once = disc.discriminator_weights([roll], demos, fm, **kwargs)
+    w_all, acc_all = disc.discriminator_weights([roll], demos, fm, collapse_actions=False, **kwargs)
+    assert np.all(w_once[-n_actions:] == 0.0) and np.abs(w_all[-n_actions:]).max() < 1e-9
+    np.testing.assert_allclose(w_once, w_all, atol=1e-9)
+    assert acc_once == pytest.approx(acc_all, abs=1e-12) and acc_once > 0.6
+
+
 def test_background_states_spread_around_the_expert_within_the_bounds() -> None:
     rng = np.random.default_rng(0)
     states = rng.normal([0.0, 5.0], [1.0, 0.1], size=(2000, 2)).astype(np.float32)

@@ -81,15 +81,23 @@ def _discriminator_rows(
     gamma: float | None,
     states_only: bool,
     background: tuple[np.ndarray, float] | None,
+    collapse_actions: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``(expert features, their weights, contrast features, their weights)`` of :func:`discriminator_weights`;
     each class's weights sum to 1/2."""
     flat, space, n_actions = train.flat(), train.observation_space, feature_map.n_actions
+    # On a state basis in the concat layout, [basis(s), onehot(a)], a state paired with every action at an equal
+    # share leaves the log-loss a function of the state columns alone, with the same weighted column statistics,
+    # and the strictly convex fit gives the action columns weight 0 by symmetry. One row per state with a fixed
+    # action (constant action columns, so no weight) is then the same fit with n_actions times fewer rows.
+    once = states_only and collapse_actions and feature_map.layout == "concat"
 
     def every_action(obs: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         # Each state with each action at an equal share: the action columns cannot then tell the classes apart.
         if len(obs) == 0:
             return np.zeros((0, feature_map.dim)), np.zeros(0)
+        if once:
+            return rollout_features(feature_map, space, obs, np.zeros(len(obs), dtype=np.int64)), weights
         feats = [rollout_features(feature_map, space, obs, np.full(len(obs), a)) for a in range(n_actions)]
         return np.concatenate(feats), np.tile(weights / n_actions, n_actions)
 
@@ -130,6 +138,7 @@ def discriminator_weights(
     gamma: float | None = None,
     states_only: bool = False,
     background: tuple[np.ndarray, float] | None = None,
+    collapse_actions: bool = True,
 ) -> tuple[np.ndarray, float]:
     """Logistic regression, the expert (label 1) against the contrast (label 0), each class of total weight 1/2;
     returns unit-norm ``w`` (the bias, a constant reward offset, is dropped) and the weighted training accuracy.
@@ -142,9 +151,11 @@ def discriminator_weights(
     ``background = (states, share)`` those states join the contrast with ``share`` of its weight.
     The columns are standardised (weighted, both classes together) before the L2 penalty applies. Solved by
     Newton's method (IRLS) on the L2-penalised log-loss: a strictly convex problem, exact and deterministic.
+    ``collapse_actions`` (with ``states_only`` and a concat-layout map) fits one row per state instead of one per
+    state and action: the same weights, ``n_actions`` times fewer rows; ``False`` builds every pair.
     """
     expert, expert_w, contrast, contrast_w = _discriminator_rows(
-        rollouts, train, feature_map, gamma, states_only, background
+        rollouts, train, feature_map, gamma, states_only, background, collapse_actions
     )
     y = np.concatenate([np.ones(len(expert)), np.zeros(len(contrast))])
     sample_w = np.concatenate([expert_w, contrast_w])
