@@ -23,6 +23,7 @@ three computed exactly here (optimal: planning on ``R = P(survive next)``, gamma
 
     python -m benchmarks.sepsis_reward --seeds 0 1 2 3 4 --out benchmarks/results/sepsis_reward
     python -m benchmarks.sepsis_reward --rewards paper_loop --set contrast:None ...   # the paper's loop
+    python -m benchmarks.sepsis_reward --set reward_sign:centred --label centred ...   # rows "learned:centred"
     python -m benchmarks.sepsis_reward --report-only --out benchmarks/results/sepsis_reward   # table of every run
     python -m benchmarks.sepsis_reward --quick --out /tmp/sepsis_quick
 """
@@ -121,7 +122,10 @@ def run(control: str, source: str, seed: int, st: dict[str, Any]) -> dict[str, A
     began = time.perf_counter()
     reward, irl = learn_reward(source, buffer, seed, st["overrides"])
     mode = _mode(source, irl, st)
-    row: dict[str, Any] = {"control": control, "source": source, "mode": mode, "seed": seed}
+    label = f"{source}:{st['label']}" if st["label"] and irl is not None else source
+    row: dict[str, Any] = {"control": control, "source": label, "mode": mode, "seed": seed}
+    if irl is not None:
+        row["overrides"] = st["overrides"]
     row["train_seconds"] = time.perf_counter() - began
     table = reward_table(reward, "state_action" if source == "sign" else mode, buffer, model, control, drop)
     best, _ = plan.optimal_policy(model, table, gamma, control)
@@ -217,6 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
     add("--gamma", type=float, default=0.99, help="discount of the planner (BatchIRL's default gamma)")
     add("--keep-leaky", action="store_true", help="keep max_dose_vaso and input_4hourly (they leak the action)")
     add("--set", nargs="*", default=[], metavar="KEY:VALUE", help="BatchIRL overrides (source.key: one source's)")
+    add("--label", default="", help="BatchIRL rows are 'SOURCE:LABEL' (give one to runs with their own --set)")
     add("--quick", action="store_true", help="smoke run: 300 patients, tiny budgets")
     add("--report-only", action="store_true", help="run nothing: tabulate every run in OUT/runs.jsonl")
     add("--out", default="benchmarks/results/sepsis_reward")
@@ -234,6 +239,7 @@ def main(argv: list[str] | None = None) -> None:
         "gamma": args.gamma,
         "drop_leaky": not args.keep_leaky,
         "overrides": deep_merge(quick, parse_overrides(args.set)),
+        "label": args.label,
         "controls": args.controls,
         "rewards": args.rewards,
         "seeds": args.seeds,

@@ -479,3 +479,17 @@ def test_model_files_keep_the_reward_and_old_files_load(mountaincar: BatchIRL, t
         with pytest.warns(UserWarning, match="no reward transform"):
             reward = v1.learned_reward
         np.testing.assert_array_equal(reward(obs, acts), v1.learned_reward_raw(obs, acts))
+
+
+def test_a_centred_reward_keeps_the_weights_and_survives_a_file(mountaincar: BatchIRL, tmp_path: Any) -> None:
+    demos = load_demonstrations("MountainCar-v0", n_trajectories=4, seed=0)
+    centred = BatchIRL("MlpPolicy", demos, seed=0, device="cpu", reward_sign="centred", **TINY).learn()
+    np.testing.assert_array_equal(centred.weights, mountaincar.weights)  # the sign is the transform's alone
+    assert centred.reward_transform is not None and centred.reward_transform["sign"] == "centred"
+    centred.save(tmp_path / "centred.zip")
+    loaded = BatchIRL.load(tmp_path / "centred.zip", device="cpu")
+    assert loaded.reward_sign == "centred" and loaded.reward_transform == centred.reward_transform
+    flat = demos.flat()
+    steps = flat["observations"], flat["actions"], flat["next_observations"]
+    np.testing.assert_array_equal(loaded.learned_reward(*steps), centred.learned_reward(*steps))
+    assert mountaincar.learned_reward(*steps).max() <= 1e-6 < centred.learned_reward(*steps).max()

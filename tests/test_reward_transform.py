@@ -81,3 +81,39 @@ def test_a_bad_cap_quantile_is_refused_naming_it(bad: Any) -> None:
     with pytest.raises(ValueError, match="reward_transform's cap_quantile"):
         parse_reward_transform({**saved, "cap_quantile": bad})
     assert parse_reward_transform(saved) == saved  # a file from before the cap: capped at the data's largest value
+
+
+@pytest.mark.parametrize("terminated", [True, False])
+def test_an_explicit_sign_overrides_the_rule_and_centred_has_mean_zero_on_the_data(terminated: bool) -> None:
+    raw, demos = _raw(), _demos(terminated=terminated)
+    auto = fit_reward_transform(raw, demos)
+    assert auto == fit_reward_transform(raw, demos, sign="cost" if terminated else "gain")
+    flipped = fit_reward_transform(raw, demos, sign="gain" if terminated else "cost")
+    assert flipped["sign"] != auto["sign"]
+    t = fit_reward_transform(raw, demos, sign="centred")
+    assert t["sign"] == "centred" and t["cap_quantile"] == 1.0 and t["low"] < t["shift"] < t["high"]
+    values = _values(raw, demos).astype(np.float64)
+    flat = demos.flat()
+    paid = transformed_reward(raw, t)(flat["observations"], flat["actions"], flat["next_observations"])
+    np.testing.assert_allclose(paid, (values - t["shift"]) / (t["high"] - t["low"]), atol=1e-5)
+    if not terminated:  # no goal states: the mean over the steps is the shift
+        assert float(np.mean(paid)) == pytest.approx(0.0, abs=1e-5)
+    assert paid.max() - paid.min() <= 1.0 + 1e-5 and paid.min() < 0.0 < paid.max()
+    soft = transformed_reward(raw, {**t, "tail": "soft"})
+    soft_paid = soft(flat["observations"], flat["actions"], flat["next_observations"]).astype(np.float64)
+    assert np.all(np.diff(soft_paid[np.argsort(values)]) >= -1e-6)  # the soft tail keeps the order on the data
+    if not terminated:
+        assert float(np.mean(soft_paid)) == pytest.approx(0.0, abs=1e-5)
+    assert parse_reward_transform(t) == t
+
+
+@pytest.mark.parametrize("bad", ["none", "Cost", None, 1])
+def test_a_bad_reward_sign_is_refused_naming_it(bad: Any) -> None:
+    demos = _demos(terminated=False)
+    with pytest.raises(ValueError, match="reward_sign must be one of"):
+        BatchIRL("MlpPolicy", demos, reward_sign=bad)
+    with pytest.raises(ValueError, match="reward_sign must be one of"):
+        fit_reward_transform(_raw(), demos, sign=bad)
+    saved = {"shift": 0.0, "scale": 1.0, "sign": bad, "low": 0.0, "high": 1.0, "tail": "clip"}
+    with pytest.raises(ValueError, match="reward_transform's sign must be one of"):
+        parse_reward_transform(saved)

@@ -39,7 +39,7 @@ from sb3_batchirl.irl.model_file import BATCHIRL_FILE_VERSION
 from sb3_batchirl.irl.model_io import BatchIRLFiles
 from sb3_batchirl.irl.records import IRLIteration
 from sb3_batchirl.irl.reward_properties import LearnedRewardProperties
-from sb3_batchirl.irl.reward_transform import REWARD_CAP_QUANTILE, check_cap_quantile, fit_reward_transform
+from sb3_batchirl.irl.reward_transform import REWARD_CAP_QUANTILE, check_reward_settings, fit_reward_transform
 from sb3_batchirl.irl.run_state import BatchIRLRunState
 from sb3_batchirl.offline_dqn.offline_dqn import OfflineDDQN
 from sb3_batchirl.offline_dqn.policies import DEFAULT_BCQ_THRESHOLD, OfflineQPolicy
@@ -102,6 +102,10 @@ class BatchIRL(LearnedRewardProperties, IterationSteps, BatchIRLFiles, BaseAlgor
     :param reward_cap_quantile: where :attr:`learned_reward` is a gain (the demonstrations mostly end by a time
         limit), its upper clip is this quantile of ``w . phi`` on the training demonstrations (1.0: their largest
         value); a cost keeps its largest value (:mod:`sb3_batchirl.irl.reward_transform`)
+    :param reward_sign: the sign of :attr:`learned_reward`: ``"auto"`` (a cost when most demonstrations end by
+        termination, read as reaching a goal; else a gain), ``"cost"``, ``"gain"``, or ``"centred"`` (mean 0 on the
+        demonstrations: for episodes that end by outcomes good and bad, such as discharge and death, where neither
+        ending nor going on should pay by itself)
     :param estimator: ``"dsfn"`` (the paper) or ``"lstd_mu"`` (the LSTD-mu baseline in the same loop)
     :param features: ``"tril"`` (the paper) or ``"handmade"`` (the paper's baseline features for the env)
     :param solver_steps: gradient steps of the offline Double DQN per iteration (warm-started across iterations)
@@ -140,6 +144,7 @@ class BatchIRL(LearnedRewardProperties, IterationSteps, BatchIRLFiles, BaseAlgor
         contrast: Sequence[Any] | None = ctr.DEFAULT_CONTRAST,
         contrast_kwargs: dict[str, Any] | None = None,
         reward_cap_quantile: float = REWARD_CAP_QUANTILE,
+        reward_sign: str = "auto",
         estimator: str = "dsfn",
         features: str = "tril",
         solver_steps: int = 3000,
@@ -157,8 +162,8 @@ class BatchIRL(LearnedRewardProperties, IterationSteps, BatchIRLFiles, BaseAlgor
         _check_choices_and_tolerances(policy, weight_method, estimator, features, epsilon, delta, accuracy_change_tol)
         self.contrast = ctr.check_contrast_choice(weight_method, contrast, contrast_kwargs)
         self.contrast_kwargs = dict(contrast_kwargs or {})
-        check_cap_quantile(reward_cap_quantile, "reward_cap_quantile")
-        self.reward_cap_quantile = float(reward_cap_quantile)
+        check_reward_settings(reward_cap_quantile, reward_sign)
+        self.reward_cap_quantile, self.reward_sign = float(reward_cap_quantile), reward_sign
         if not 0.0 < validation_fraction < 1.0 or not 0.0 <= gamma < 1.0 or n_iterations < 1 or solver_steps < 1:
             raise ValueError("need 0 < validation_fraction < 1, 0 <= gamma < 1, n_iterations >= 1, solver_steps >= 1")
         super().__init__(
@@ -408,5 +413,5 @@ class BatchIRL(LearnedRewardProperties, IterationSteps, BatchIRLFiles, BaseAlgor
         self.policy.set_training_mode(False)
         assert self.run_state.train is not None  # set by _run
         self.reward_transform = fit_reward_transform(
-            self.learned_reward_raw, self.run_state.train, self.reward_cap_quantile
+            self.learned_reward_raw, self.run_state.train, self.reward_cap_quantile, self.reward_sign
         )

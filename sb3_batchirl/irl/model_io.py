@@ -57,6 +57,7 @@ class BatchIRLFiles(OfflineLearnMixin):
             "contrast",
             "contrast_kwargs",
             "reward_cap_quantile",
+            "reward_sign",
             "estimator",
             "features",
             "solver_steps",

@@ -26,7 +26,10 @@ information the data hold, so it is taken from them:
   hyperparameters are tuned to (a std-scaled reward sat some 10 units above 0 on CartPole, in Q-values of 1000);
 * **sign rule**: when most demonstrations end by termination (the expert reached its goal), shift so that the
   reward is <= 0 everywhere (a cost: ending sooner pays); when most are cut by a time limit (the expert kept
-  going), so that it is >= 0 everywhere (surviving pays).
+  going), so that it is >= 0 everywhere (surviving pays). The rule reads an ending as a goal, which logged
+  decisions need not be: a patient's stay ends by discharge or by death. BatchIRL's ``reward_sign`` overrides it:
+  ``"cost"``, ``"gain"``, or ``"centred"``, zero mean on the demonstrations (in ``[low - mean, high - mean]``
+  over the unit), so that neither ending nor going on pays by itself and only where the reward varies does.
 """
 
 from __future__ import annotations
@@ -38,11 +41,14 @@ import numpy as np
 from sb3_batchirl.common.chunks import even_slices
 from sb3_batchirl.common.policies import CHUNK_ROWS
 from sb3_batchirl.data.buffer import DemonstrationBuffer
-from sb3_batchirl.rewards import TAILS, LearnedReward, transition_rewards
+from sb3_batchirl.rewards import TAIL_SHARE, TAILS, LearnedReward, transition_rewards
 
 __all__ = [
     "REWARD_CAP_QUANTILE",
+    "REWARD_SIGNS",
     "check_cap_quantile",
+    "check_reward_settings",
+    "check_reward_sign",
     "demonstrations_end_by_termination",
     "fit_reward_transform",
     "goal_states",
@@ -52,6 +58,8 @@ __all__ = [
 
 #: The default quantile of a gain reward's values on the demonstrations at which it is capped (see above).
 REWARD_CAP_QUANTILE = 0.9
+#: BatchIRL's ``reward_sign`` choices: ``"auto"`` is the sign rule, the others override it (see above).
+REWARD_SIGNS = ("auto", "cost", "gain", "centred")
 
 
 def demonstrations_end_by_termination(demos: DemonstrationBuffer) -> bool:
@@ -65,7 +73,7 @@ def goal_states(demos: DemonstrationBuffer) -> np.ndarray:
 
 
 def fit_reward_transform(
-    raw: LearnedReward, demos: DemonstrationBuffer, cap_quantile: float = REWARD_CAP_QUANTILE
+    raw: LearnedReward, demos: DemonstrationBuffer, cap_quantile: float = REWARD_CAP_QUANTILE, sign: str = "auto"
 ) -> dict[str, Any]:
     """``{"shift", "scale", "sign", "low", "high", "tail", "cap_quantile"}`` for ``raw`` (the untransformed
     ``w . phi``) from the demonstrations' steps (their next states, for a reward that scores them) and the goal
@@ -74,13 +82,16 @@ def fit_reward_transform(
     :param raw: the reward with ``shift=0, scale=1``
     :param demos: the demonstrations (BatchIRL's training split)
     :param cap_quantile: a gain's upper clip ``high``, as a quantile of its values on the data (1.0: the largest);
-        a cost's ``high`` is always its largest value
-    :return: JSON-able transform: ``sign`` is ``"cost"`` (<= 0) or ``"gain"`` (>= 0), ``low`` the raw reward's
-        least value on the data and ``high`` its cap, ``shift`` and ``scale`` the clipped tail's linear map
-        (``scale`` is also the soft tail's unit), ``tail`` ``"clip"`` (:class:`~sb3_batchirl.rewards.LearnedReward`
-        gives both formulas), ``cap_quantile`` the quantile ``high`` is (1.0 for a cost)
+        a cost's and a centred reward's ``high`` is always the largest value
+    :param sign: one of :data:`REWARD_SIGNS`; ``"auto"`` is the sign rule
+    :return: JSON-able transform: ``sign`` is ``"cost"`` (<= 0), ``"gain"`` (>= 0) or ``"centred"`` (mean 0 on
+        the data), ``low`` the raw reward's least value on the data and ``high`` its cap, ``shift`` and ``scale``
+        the clipped tail's linear map (``scale`` is also the soft tail's unit), ``tail`` ``"clip"``
+        (:class:`~sb3_batchirl.rewards.LearnedReward` gives both formulas), ``cap_quantile`` the quantile ``high``
+        is (1.0 but for a gain)
     """
     check_cap_quantile(cap_quantile)
+    check_reward_sign(sign)
     flat = demos.flat()
     obs, actions, landed = flat["observations"], flat["actions"], flat["next_observations"]
     # A chunk at a time: one pass would hold phi(s, a) of every transition (1.8 GB in float32 on 7e6); 64-aligned
@@ -91,13 +102,15 @@ def fit_reward_transform(
     goals = goal_states(demos)
     if len(goals):  # the goal states the demonstrations end in count as demonstration states (absorbing ones)
         values = np.concatenate([values, raw.all_actions(goals).reshape(-1).astype(np.float64)])
-    cost = demonstrations_end_by_termination(demos)
-    quantile = 1.0 if cost else float(cap_quantile)
+    if sign == "auto":
+        sign = "cost" if demonstrations_end_by_termination(demos) else "gain"
+    quantile = float(cap_quantile) if sign == "gain" else 1.0
     low, high = float(values.min()), float(np.quantile(values, quantile))
+    shifts = {"cost": high, "gain": low, "centred": float(np.clip(values, low, high).mean())}
     return {
-        "shift": high if cost else low,
+        "shift": shifts[sign],
         "scale": max(high - low, 1e-8),
-        "sign": "cost" if cost else "gain",
+        "sign": sign,
         "low": low,
         "high": high,
         "tail": "clip",
@@ -111,13 +124,33 @@ def check_cap_quantile(value: Any, name: str = "cap_quantile") -> None:
         raise ValueError(f"{name} must be a number in (0, 1] (1.0 caps at the data's largest value), got {value!r}")
 
 
+def check_reward_sign(value: Any, name: str = "reward_sign") -> None:
+    """Refuse a sign choice outside :data:`REWARD_SIGNS`, naming ``name``."""
+    if not isinstance(value, str) or value not in REWARD_SIGNS:
+        raise ValueError(f"{name} must be one of {REWARD_SIGNS} ('auto': the sign rule), got {value!r}")
+
+
+def check_reward_settings(cap_quantile: Any, sign: Any) -> None:
+    """Refuse BatchIRL's ``reward_cap_quantile`` or ``reward_sign``, naming the one that is wrong."""
+    check_cap_quantile(cap_quantile, "reward_cap_quantile")
+    check_reward_sign(sign)
+
+
+def _soft_shift(transform: dict[str, Any]) -> float:
+    """The soft tail's offset: the mapped reward's top (a cost), bottom (a gain) or mean on the data (centred)."""
+    if transform["sign"] != "centred":
+        return 1.0 if transform["sign"] == "cost" else 0.0
+    mean_u = (float(transform["shift"]) - float(transform["low"])) / float(transform["scale"])
+    return TAIL_SHARE + (1.0 - TAIL_SHARE) * mean_u
+
+
 def transformed_reward(raw: LearnedReward, transform: dict[str, Any]) -> LearnedReward:
     """``raw`` (the untransformed ``w . phi``) under a transform of :func:`fit_reward_transform` or a file: its
     ``tail`` (``"clip"`` when it names none, as before file version 4); a file from before the clip (version 2)
     is neither clipped nor bounded."""
     clip = None if transform.get("low") is None else (float(transform["low"]), float(transform["high"]))
     tail = transform.get("tail", "clip")
-    shift = (1.0 if transform["sign"] == "cost" else 0.0) if tail == "soft" else transform["shift"]
+    shift = _soft_shift(transform) if tail == "soft" else transform["shift"]
     return LearnedReward(
         raw.feature_map,
         raw.weights,
@@ -151,8 +184,8 @@ def parse_reward_transform(value: Any) -> dict[str, Any] | None:
             f"reward_transform must hold a finite shift, a scale > 0, a sign and optional finite low <= high, "
             f"got {value!r}"
         )
-    if value["sign"] not in ("cost", "gain"):
-        raise ValueError(f"reward_transform's sign must be 'cost' or 'gain', got {value['sign']!r}")
+    if value["sign"] not in REWARD_SIGNS[1:]:
+        raise ValueError(f"reward_transform's sign must be one of {REWARD_SIGNS[1:]}, got {value['sign']!r}")
     if value.get("tail", "clip") not in TAILS:
         raise ValueError(f"reward_transform's tail must be one of {TAILS}, got {value['tail']!r}")
     check_cap_quantile(value.get("cap_quantile", 1.0), "reward_transform's cap_quantile")
