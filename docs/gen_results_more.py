@@ -6,6 +6,7 @@ the page's blocks; :func:`pages` binds them. ``gen_results.py`` documents the ma
 
 from __future__ import annotations
 
+import json
 import statistics
 from collections.abc import Callable
 from functools import partial
@@ -225,15 +226,19 @@ def sepsis_reward(g: ModuleType) -> Blocks:
     """Exact ICU-Sepsis survival of the policy that is optimal for the learned reward."""
     d = g._load("sepsis_reward/sepsis_reward.json")
     s, ref = d["settings"], d["references"]
-    learned = {r["control"]: r for r in d["runs"] if r["source"] == "learned"}
+    learned = {(r["control"], r["source"]): r for r in d["runs"] if r["source"].split(":")[0] == "learned"}
     clin = ref["clinicians"]["survival"]
-    random = {c: ref[c]["random"]["survival"] for c in learned}
+
+    def name(r: dict[str, Any]) -> str:
+        over = r.get("overrides") or {}
+        return f"`{r['source']}` ({json.dumps(over)})" if over else f"`{r['source']}` (the defaults)"
+
     facts = "\n".join(
-        f"- {c} ({'all 25 actions' if c == 'joint' else 'the paper 5'}): the `R_w`-optimal policy survives "
-        f"{r['optimal_survival']:.3f}, against the clinicians' {clin:.3f} and random's {random[c]:.3f}"
-        f"; `R_w` per step: clinicians {r['R_per_step_clinicians']:.4f}, random {r['R_per_step_random']:.4f} "
-        f"(discounted from `d_0`: {r['R_clinicians']:.3f} and {r['R_random']:.3f})."
-        for c, r in sorted(learned.items())
+        f"- {c} ({'all 25 actions' if c == 'joint' else 'the paper 5'}), {name(r)}: the `R_w`-optimal policy "
+        f"survives {r['optimal_survival']:.3f} ({'at or above' if r['optimal_survival'] >= clin else 'below'} the "
+        f"clinicians' {clin:.3f}; random {ref[c]['random']['survival']:.3f}); `R_w` per step: clinicians "
+        f"{r['R_per_step_clinicians']:.4f}, random {r['R_per_step_random']:.4f}; trained in {r['train_seconds']:.0f} s."
+        for (c, _), r in sorted(learned.items())
     )
     settings = (
         f"Cohort of {s['n_trajectories']:,} patients, seed {', '.join(map(str, s['seeds']))}, discount {s['gamma']}"
