@@ -226,20 +226,32 @@ def sepsis_reward(g: ModuleType) -> Blocks:
     """Exact ICU-Sepsis survival of the policy that is optimal for the learned reward."""
     d = g._load("sepsis_reward/sepsis_reward.json")
     s, ref = d["settings"], d["references"]
-    learned = {(r["control"], r["source"]): r for r in d["runs"] if r["source"].split(":")[0] == "learned"}
+    learned: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in d["runs"]:
+        if r["source"].split(":")[0] == "learned":
+            learned.setdefault((r["control"], r["source"]), []).append(r)
     clin = ref["clinicians"]["survival"]
 
     def name(r: dict[str, Any]) -> str:
         over = r.get("overrides") or {}
         return f"`{r['source']}` ({json.dumps(over)})" if over else f"`{r['source']}` (the defaults)"
 
-    facts = "\n".join(
-        f"- {c} ({'all 25 actions' if c == 'joint' else 'the paper 5'}), {name(r)}: the `R_w`-optimal policy "
-        f"survives {r['optimal_survival']:.3f} ({'at or above' if r['optimal_survival'] >= clin else 'below'} the "
-        f"clinicians' {clin:.3f}; random {ref[c]['random']['survival']:.3f}); `R_w` per step: clinicians "
-        f"{r['R_per_step_clinicians']:.4f}, random {r['R_per_step_random']:.4f}; trained in {r['train_seconds']:.0f} s."
-        for (c, _), r in sorted(learned.items())
-    )
+    def line(c: str, rows: list[dict[str, Any]]) -> str:
+        rows = sorted(rows, key=lambda r: r["seed"])
+        survival = [r["optimal_survival"] for r in rows]
+        mean = statistics.fmean(survival)
+        seeds = ", ".join(f"{v:.3f}" for v in survival)
+        per_step = [(r["R_per_step_clinicians"], r["R_per_step_random"]) for r in rows]
+        return (
+            f"- {c} ({'all 25 actions' if c == 'joint' else 'the paper 5'}), {name(rows[0])}: the `R_w`-optimal "
+            f"policy survives {mean:.3f} over {len(rows)} seed(s) ({seeds}; "
+            f"{'every seed at or above' if min(survival) >= clin else 'not every seed at or above'} the clinicians' "
+            f"{clin:.3f}; random {ref[c]['random']['survival']:.3f}); `R_w` per step, clinicians / random: "
+            + ", ".join(f"{a:.4f} / {b:.4f}" for a, b in per_step)
+            + f"; trained in {statistics.fmean(r['train_seconds'] for r in rows):.0f} s on average."
+        )
+
+    facts = "\n".join(line(c, rows) for (c, _), rows in sorted(learned.items()))
     settings = (
         f"Cohort of {s['n_trajectories']:,} patients, seed {', '.join(map(str, s['seeds']))}, discount {s['gamma']}"
         + (", leaky features dropped" if s["drop_leaky"] else "")

@@ -31,8 +31,8 @@ information the data hold, so it is taken from them:
   ``"cost"``, ``"gain"``, or ``"centred"``, zero mean on the demonstrations (in ``[low - mean, high - mean]``
   over the unit), so that neither ending nor going on pays by itself and only where the reward varies does.
   Measured on ICU-Sepsis (10,000 clinician patients, exact planning, ``benchmarks/sepsis_reward.py``): on
-  ``phi(s, a)`` the planner survives 0.781 on the cost and 0.785 centred (5 actions; 0.788 with all 25), against
-  the clinicians' 0.782.
+  ``phi(s, a)`` the planner survives 0.781 on the cost (seed 0) and 0.785 centred (5 actions, 3 seeds; 0.787 with
+  all 25), against the clinicians' 0.782.
 """
 
 from __future__ import annotations
