@@ -109,9 +109,12 @@ def fit_reward_transform(
         sign = "cost" if demonstrations_end_by_termination(demos) else "gain"
     quantile = float(cap_quantile) if sign == "gain" else 1.0
     low, high = float(values.min()), float(np.quantile(values, quantile))
-    shifts = {"cost": high, "gain": low, "centred": float(np.clip(values, low, high).mean())}
+    if sign == "centred":
+        shift = float(np.clip(values, low, high).mean())
+    else:
+        shift = high if sign == "cost" else low
     return {
-        "shift": shifts[sign],
+        "shift": shift,
         "scale": max(high - low, 1e-8),
         "sign": sign,
         "low": low,
