@@ -109,10 +109,8 @@ def fit_reward_transform(
         sign = "cost" if demonstrations_end_by_termination(demos) else "gain"
     quantile = float(cap_quantile) if sign == "gain" else 1.0
     low, high = float(values.min()), float(np.quantile(values, quantile))
-    if sign == "centred":
-        shift = float(np.clip(values, low, high).mean())
-    else:
-        shift = high if sign == "cost" else low
+    ends = {"cost": high, "gain": low}
+    shift = float(np.clip(values, low, high).mean()) if sign == "centred" else ends[sign]
     return {
         "shift": shift,
         "scale": max(high - low, 1e-8),
