@@ -30,6 +30,7 @@ __all__ = [
     "BASELINE_FEATURES",
     "METHOD_NAMES",
     "MethodOutput",
+    "PAPER_LOOP",
     "RandomPolicy",
     "RunSpec",
     "data_source",
@@ -47,6 +48,9 @@ __all__ = [
 METHOD_NAMES = ("batchirl", "lstd_mu", "scirl", "tril", "il", "random")
 BUNDLED_TRAJECTORIES = 100  # trajectories per env in the package's data; larger sizes need a generated file
 GENERATION_SEED = 0  # seeds the expert's rollouts of a generated file (part of the runs' config)
+#: The paper's loop in BatchIRL's keywords (no contrast, the max-margin QP): LSTD-mu's weight step, here and in the
+#: transfer benchmark, whatever BatchIRL's default weight step is.
+PAPER_LOOP: dict[str, Any] = {"contrast": None, "weight_method": "max_margin"}
 #: Feature maps of the linear baselines (LSTD-mu, SCIRL): the paper's hand-made ones, or TRIL's learned ones.
 BASELINE_FEATURES = ("handmade", "tril")
 
@@ -135,8 +139,11 @@ def method_config(method: str, overrides: dict[str, Any], baseline_features: str
         return {"batchirl_kwargs": deep_merge(shared, own)}
     if method == "lstd_mu":
         # The shared estimator_kwargs are DSFN's (LSTDMu rejects them); LSTD-mu's come from lstd_mu.estimator_kwargs.
-        kwargs = {k: v for k, v in shared.items() if k != "estimator_kwargs"}
-        return {"batchirl_kwargs": deep_merge(kwargs, {"estimator": "lstd_mu", "features": baseline_features, **own})}
+        # The new reward's settings do not apply: LSTD-mu is the paper's baseline, in the paper's loop.
+        dropped = ("estimator_kwargs", *PAPER_LOOP, "contrast_kwargs")
+        kwargs = {k: v for k, v in shared.items() if k not in dropped}
+        own_kwargs = {"estimator": "lstd_mu", "features": baseline_features, **own, **PAPER_LOOP}
+        return {"batchirl_kwargs": deep_merge(kwargs, own_kwargs)}
     config = {
         "features": baseline_features,
         "scirl_kwargs": dict(own),

@@ -24,7 +24,7 @@ import numpy as np
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvStepReturn
 
-from benchmarks.methods import METHOD_NAMES, method_config
+from benchmarks.methods import METHOD_NAMES, PAPER_LOOP, method_config
 from sb3_batchirl.cli.zoo import deep_merge
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.rewards import transition_rewards
@@ -222,8 +222,8 @@ def data_sign(demos: DemonstrationBuffer) -> float:
 
 
 def paper_loop_overrides() -> dict[str, Any]:
-    """The paper's loop in BatchIRL's keywords: no contrast, the max-margin QP."""
-    return {"contrast": None, "weight_method": "max_margin"}
+    """The paper's loop in BatchIRL's keywords: no contrast, the max-margin QP (a copy of :data:`PAPER_LOOP`)."""
+    return dict(PAPER_LOOP)
 
 
 def source_config(source: str, overrides: dict[str, Any]) -> dict[str, Any]:

@@ -104,6 +104,10 @@ def test_method_config_routes_overrides() -> None:
     assert method_config("batchirl", overrides)["batchirl_kwargs"]["estimator_kwargs"] == {"max_steps": 9}
     lstd = method_config("lstd_mu", overrides, "tril")["batchirl_kwargs"]
     assert lstd["estimator"] == "lstd_mu" and lstd["features"] == "tril" and lstd["estimator_kwargs"] == {"reg": 0.1}
+    # LSTD-mu stays in the paper's loop whatever weight step the shared settings ask of BatchIRL
+    paper = method_config("lstd_mu", {"weight_method": "discriminator", "contrast_kwargs": {"horizon": 3}})
+    assert paper["batchirl_kwargs"]["contrast"] is None and paper["batchirl_kwargs"]["weight_method"] == "max_margin"
+    assert "contrast_kwargs" not in paper["batchirl_kwargs"]
     scirl = method_config("scirl", overrides)
     assert scirl["solver_steps"] == 50 and scirl["scirl_kwargs"] == {"n_iterations": 3} and "tril_kwargs" not in scirl
     assert method_config("il", overrides)["tril_kwargs"] == {"max_steps": 7}
