@@ -29,8 +29,8 @@ from sb3_batchirl.data.buffer import DemonstrationBuffer
 __all__ = [
     "BASELINE_FEATURES",
     "METHOD_NAMES",
-    "MethodOutput",
     "PAPER_LOOP",
+    "MethodOutput",
     "RandomPolicy",
     "RunSpec",
     "data_source",
