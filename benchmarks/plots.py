@@ -9,13 +9,23 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import platform
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["markdown_table", "mean_se", "plot_returns", "references", "summarise", "write_reports"]
+__all__ = [
+    "markdown_table",
+    "mean_se",
+    "plot_returns",
+    "provenance",
+    "references",
+    "summarise",
+    "write_reports",
+]
 
 # The paper draws TRIL+DSFN in red; fixed colours keep a method's line the same colour in every panel and run.
 _COLOURS = {
@@ -124,6 +134,14 @@ def markdown_table(
     return "\n".join(lines) + "\n"
 
 
+def provenance() -> str:
+    """The hardware and library versions a figure was made with, for a line on the figure itself."""
+    from benchmarks.methods import versions
+
+    made_with = ", ".join(f"{k} {v}" for k, v in versions().items())
+    return f"{platform.machine()}, {os.cpu_count()} CPUs; {made_with}"
+
+
 def plot_returns(
     summary: list[dict[str, Any]],
     path: str | Path,
@@ -168,6 +186,7 @@ def plot_returns(
         ax.set_ylabel("return on the simulator")
     if envs:
         axes[0].legend(fontsize="small")
+    fig.text(0.005, 0.005, provenance(), fontsize=6, color="grey")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)

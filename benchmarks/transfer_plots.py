@@ -13,8 +13,6 @@ import csv
 import json
 import math
 import multiprocessing
-import os
-import platform
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
@@ -23,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks import grid
+from benchmarks.plots import provenance
 
 FIELDS = (
     "env",
@@ -271,10 +270,7 @@ def plot(summary: Sequence[dict[str, Any]], path: str | Path) -> Path:
             legend.setdefault(label, handle)
     if legend:
         fig.legend(list(legend.values()), list(legend), loc="outside right upper", fontsize="x-small")
-    from benchmarks.methods import versions  # the hardware and versions, on the figure itself
-
-    made_with = ", ".join(f"{k} {v}" for k, v in versions().items())
-    fig.text(0.005, 0.005, f"{platform.machine()}, {os.cpu_count()} CPUs; {made_with}", fontsize=6, color="grey")
+    fig.text(0.005, 0.005, provenance(), fontsize=6, color="grey")  # the hardware and versions, on the figure
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
