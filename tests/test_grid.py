@@ -13,7 +13,7 @@ import torch as th
 
 from benchmarks import grid
 from benchmarks.methods import RandomPolicy, RunSpec, method_config, run_method, score_policy
-from benchmarks.plots import markdown_table, summarise
+from benchmarks.plots import markdown_table, provenance, summarise
 from sb3_batchirl.data.bundled import load_demonstrations
 
 ENV = "MountainCar-v0"  # the smallest bundled data: 100 trajectories of at most 200 steps
@@ -114,6 +114,17 @@ def test_method_config_routes_overrides() -> None:
     assert method_config("random", overrides) == {}
     with pytest.raises(ValueError, match="unknown method"):
         method_config("gail", overrides)
+
+
+def test_figures_name_their_hardware_and_versions() -> None:
+    import os
+    import platform
+
+    import stable_baselines3
+
+    line = provenance()
+    assert line.startswith(f"{platform.machine()}, {os.cpu_count()} CPUs; ")
+    assert f"torch {th.__version__}" in line and f"stable_baselines3 {stable_baselines3.__version__}" in line
 
 
 def test_tril_alone_reproduces_batchirl_warm_start() -> None:
