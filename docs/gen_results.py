@@ -192,7 +192,7 @@ def speed() -> Blocks:
 
 
 def grid() -> Blocks:
-    """The Fig. 3 grid: its table and figure, and the two claims checked cell by cell."""
+    """The Fig. 3 grid: its table and figure, and the claims checked cell by cell."""
     d = _load("grid/summary.json")
     score = {(s["env"], s["n_trajectories"], s["method"]): s for s in d["summary"]}
     cells = sorted({(env, n) for env, n, _ in score})
@@ -200,6 +200,10 @@ def grid() -> Blocks:
     gaps = {c: abs(score[(*c, "batchirl")]["score_mean"] - score[(*c, "tril")]["score_mean"]) for c in near_tril}
     held = [c for c in near_tril if gaps[c] <= 0.05]
     gap = max(gaps.values())
+    # The policy side must not get worse than the warm start it begins from (BatchIRL >= TRIL - 0.02, every cell)
+    loss = {c: score[(*c, "batchirl")]["score_mean"] - score[(*c, "tril")]["score_mean"] for c in cells}
+    kept = [c for c in cells if loss[c] >= -0.02]
+    worst = min(loss, key=lambda c: loss[c])
     above = [
         c
         for c in cells
@@ -211,6 +215,8 @@ def grid() -> Blocks:
     checks = (
         f"- BatchIRL within 0.05 of TRIL at |D_e| >= 10: holds in {len(held)} of {len(near_tril)} cells "
         f"(largest gap {gap:.2f}).\n"
+        f"- BatchIRL >= TRIL - 0.02 (no loss on the policy side): holds in {len(kept)} of {len(cells)} cells "
+        f"(least BatchIRL - TRIL {loss[worst]:+.3f}, {worst[0]} at {worst[1]}).\n"
         f"- BatchIRL at or above both LSTD-mu and SCIRL: holds in {len(above)} of {len(cells)} cells"
         + (f" ({', '.join(f'{e} at {n}' for e, n in above)})." if above else ".")
     )
