@@ -225,7 +225,7 @@ def grid() -> Blocks:
         f"{', '.join(s['methods'])}; seeds {', '.join(map(str, s['seeds']))}; {s['episodes']} scoring episodes "
         "per run; "
         f"baselines on `{s['baseline_features']}` features. {len(runs)} runs in `runs.csv`, "
-        f"{hours:.1f} CPU-hours of training and scoring in all."
+        f"{hours:.1f} hours of training and scoring in all (the runs' wall times)."
     )
     return {
         "settings": settings,
