@@ -196,12 +196,11 @@ def grid() -> Blocks:
     d = _load("grid/summary.json")
     score = {(s["env"], s["n_trajectories"], s["method"]): s for s in d["summary"]}
     cells = sorted({(env, n) for env, n, _ in score})
-    near_tril = [c for c in cells if c[1] >= 10]
-    gaps = {c: abs(score[(*c, "batchirl")]["score_mean"] - score[(*c, "tril")]["score_mean"]) for c in near_tril}
-    held = [c for c in near_tril if gaps[c] <= 0.05]
-    gap = max(gaps.values())
-    # The policy side must not get worse than the warm start it begins from (BatchIRL >= TRIL - 0.02, every cell)
     loss = {c: score[(*c, "batchirl")]["score_mean"] - score[(*c, "tril")]["score_mean"] for c in cells}
+    near_tril = [c for c in cells if c[1] >= 10]
+    held = [c for c in near_tril if abs(loss[c]) <= 0.05]
+    gap = max(abs(loss[c]) for c in near_tril)
+    # The policy side must not get worse than the warm start it begins from (BatchIRL >= TRIL - 0.02, every cell)
     kept = [c for c in cells if loss[c] >= -0.02]
     worst = min(loss, key=lambda c: loss[c])
     above = [
