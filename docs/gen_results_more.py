@@ -333,7 +333,51 @@ def transfer_fixed_horizon(g: ModuleType) -> Blocks:
     }
 
 
+def _span(values: list[float]) -> str:
+    low, high = min(values), max(values)
+    return f"{low:.2f}" if f"{low:.2f}" == f"{high:.2f}" else f"{low:.2f} to {high:.2f}"
+
+
+def contrast_diagnostics(g: ModuleType) -> Blocks:
+    """The default reward on the model's contrast roll-outs, on simulator roll-outs, and the model's terminations."""
+    d = g._load("contrast_diagnostics/summary.json")
+    facts = []
+    groups = {(r["env"], json.dumps(r["overrides"], sort_keys=True)) for r in d["rows"]}
+    for env, over in sorted(groups, key=lambda g: (g[0], g[1] != "{}", g[1])):  # the defaults first
+        rows = [r for r in d["rows"] if (r["env"], json.dumps(r["overrides"], sort_keys=True)) == (env, over)]
+        seeds = ", ".join(sorted({f"{r['n_demos']}/{r['seed']}" for r in rows}))
+        line = (
+            f"- {env}, {'the defaults' if over == '{}' else f'`{over}`'}, {len(rows)} model(s) (demonstrations/seed "
+            f"{seeds}): ordered on the model's roll-outs in {sum(r['model_ordered'] for r in rows)}"
+        )
+        if "sim_expert" in rows[0]:
+            line += f", on the simulator in {sum(r['sim_ordered'] for r in rows)}"
+        aucs = [r["auc_random"] for r in rows]
+        t = [r["terminations"] for r in rows]
+        line += (
+            f"; AUC of the demonstrations' steps against random's {_span(aucs)}; the model calls "
+            f"{statistics.fmean(x['held_out_predicted'] for x in t):.3f} of held-out transitions terminal, against "
+            f"{statistics.fmean(x['held_out_true'] for x in t):.3f} in truth."
+        )
+        facts.append(line)
+    return {
+        "facts": "\n".join(facts),
+        "table": g._md_table("contrast_diagnostics/table.md"),
+        "files": g._files("contrast_diagnostics/summary.json", "contrast_diagnostics/runs.jsonl"),
+        "versions": g._versions(d.get("versions")),
+    }
+
+
 def pages(g: ModuleType) -> dict[str, Callable[[], Blocks]]:
     """The page functions of this module, bound to ``gen_results`` (``g``)."""
-    fns = (bcq_support, dsfn_iterates, reward_ranking, transfer_fixed_horizon, sepsis_reward, dsfn_intervals, scale)
+    fns = (
+        bcq_support,
+        dsfn_iterates,
+        reward_ranking,
+        transfer_fixed_horizon,
+        sepsis_reward,
+        dsfn_intervals,
+        scale,
+        contrast_diagnostics,
+    )
     return {fn.__name__: partial(fn, g) for fn in fns}

@@ -140,6 +140,23 @@ def test_rollouts_end_at_terminal_states_and_stop_where_the_model_is_unsure() ->
     assert roll.stopped > 0.4 and set(np.unique(roll.observations)) <= {1, 2, 3, 4, 5}
 
 
+@pytest.mark.parametrize("share", [0.0, 0.3, 1.0])
+def test_a_share_of_rollouts_starts_where_the_trajectories_start(share: float) -> None:
+    demos = chain_demos()
+    settings = ctr.ContrastSettings(horizon=3, n_starts=200, initial_share=share)
+    (roll,) = ctr.rollout_contrast(("random",), demos, demos, None, settings, seed=1, model=ExactChain())
+    first = roll.starts[roll.steps == 0]
+    n_initial = round(share * 200)
+    assert np.isin(first[:n_initial], demos.traj_starts).all()
+    if share == 0.0:  # no share: the uniform draw over every data state, as without the setting
+        (plain,) = ctr.rollout_contrast(
+            ("random",), demos, demos, None, ctr.ContrastSettings(horizon=3, n_starts=200), seed=1, model=ExactChain()
+        )
+        np.testing.assert_array_equal(roll.observations, plain.observations)
+    elif share < 1.0:
+        assert np.isin(first[n_initial:], demos.traj_starts).mean() < 1.0
+
+
 def test_disagreement_grows_off_the_data() -> None:
     rng = np.random.default_rng(0)
     states = [rng.uniform(-1.0, 1.0, size=(12, 2))]  # 12 trajectories of 50 steps, staying inside [-1, 1]^2
@@ -195,6 +212,7 @@ def test_disagreement_grows_off_the_data() -> None:
         ({"contrast_kwargs": {"discriminator_features": "cubic"}}, r"discriminator_features'\] must be one of"),
         ({"contrast_kwargs": {"background_share": 1.0}}, r"background_share'\] must be in \[0, 1\)"),
         ({"contrast_kwargs": {"background_width": 0}}, r"background_width'\] must be a finite number > 0"),
+        ({"contrast_kwargs": {"initial_share": 1.5}}, r"initial_share'\] must be in \[0, 1\]"),
         ({"weight_method": "discriminator", "contrast": None}, "'discriminator' needs contrast policies"),
         ({"weight_method": "projection"}, "'projection' does not use contrast policies"),
     ],

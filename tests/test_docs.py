@@ -76,3 +76,12 @@ def test_later_pages_hold_the_numbers_of_the_result_files() -> None:
         assert f"| {row['learn_seconds']:.1f} s |" in page
     default = gen._load("reward_ranking/summary.json")["default"]
     assert f"in {default['ranked']} of {default['models']} models" in gen.render("reward_ranking")
+
+
+def test_the_contrast_page_counts_the_result_files_rows() -> None:
+    """The contrast diagnostics page's per-task counts come from its summary file."""
+    gen = _gen_results()
+    rows = [r for r in gen._load("contrast_diagnostics/summary.json")["rows"] if r["env"] == "Acrobot-v1"]
+    default = [r for r in rows if not r["overrides"]]
+    line = f"ordered on the model's roll-outs in {sum(r['model_ordered'] for r in default)}, on the simulator in "
+    assert line + f"{sum(r['sim_ordered'] for r in default)};" in gen.render("contrast_diagnostics")

@@ -76,6 +76,13 @@ class ContrastSettings:
         without it the sign of the cart position's square was a coin toss (the roll-outs barely move the cart),
         and a falling pole that drove the cart away met the reward's upper clip
     :param background_width: the background states' std, in units of the expert states' std per entry
+    :param initial_share: this share of the ``n_starts`` roll-outs starts from the trajectories' first states (drawn
+        uniformly among them) instead of any data state: the contrast then also holds where a policy goes from the
+        start, not only where it strays from the expert's path. 0 (the default) starts every roll-out from a data
+        state drawn uniformly. Measured on Acrobot (``benchmarks/contrast_diagnostics.py``, 10 and 100
+        demonstrations, seeds 0-4): at 0.5 a random policy's reward per step on the simulator fell below the
+        expert's in all 10 models, by 0.06 to 0.18 (at 0: in 8 of 10), but the expert with 30% random actions
+        still scored above the expert in 6 of 10, so the full ranking held in 4 of 10 (at 0: 3 of 10)
     :param max_fit_transitions: the dynamics ensemble and the discriminator's expert side are fitted on at most
         this many training transitions, and the stopping threshold is calibrated on at most this many held-out
         ones (whole trajectories drawn with the seed; all of them below it, so small data are unaffected). Both
@@ -94,6 +101,7 @@ class ContrastSettings:
     discriminator_features: str = "auto"
     background_share: float = 0.2
     background_width: float = 3.0
+    initial_share: float = 0.0
     max_fit_transitions: int = 200_000
 
     @classmethod
@@ -116,6 +124,7 @@ class ContrastSettings:
             ("disagreement_quantile", lambda v: 0.0 < v <= 1.0, "in (0, 1]"),
             ("discriminator_l2", lambda v: 0.0 <= v < inf, "a finite number >= 0"),
             ("background_share", lambda v: 0.0 <= v < 1.0, "in [0, 1)"),
+            ("initial_share", lambda v: 0.0 <= v <= 1.0, "in [0, 1]"),
             ("background_width", lambda v: 0.0 < v < inf, "a finite number > 0"),
         ]
         for name, ok, requirement in numbers:
@@ -272,6 +281,9 @@ def rollout_contrast(
     threshold = max(quantile, float(settings.disagreement_floor))
     flat = train.flat()
     starts = rng.integers(train.n_transitions, size=settings.n_starts)
+    n_initial = round(settings.initial_share * settings.n_starts)
+    if n_initial:  # drawn only then, so that a share of 0 leaves every other draw as it was
+        starts[:n_initial] = train.traj_starts[rng.integers(train.n_trajectories, size=n_initial)]
     out = []
     for entry, name in zip(contrast, contrast_names(tuple(contrast)) or [], strict=True):
         act = _policy_fn(entry, pi0, train.n_actions, rng)

@@ -1,0 +1,232 @@
+"""Where the default reward's evidence comes from: the discriminator on the model's roll-outs and on the simulator.
+
+BatchIRL's default reward is a logistic discriminator, the demonstrations against contrast policies rolled out in a
+dynamics ensemble fitted on them. Its reward depends on the data split, TRIL's ``pi_0`` and ``phi``, the settings
+and the seed, not on any IRL iteration (``benchmarks.reward_ranking`` uses the same fact), so each run here trains
+BatchIRL at the ``--set`` settings for zero IRL iterations (TRIL, the ensemble, the roll-outs, the discriminator)
+and reports, for ``model.learned_reward``'s transform of that reward:
+
+- **model side**: the reward per step of the training demonstrations and of each contrast policy's roll-outs (the
+  steps a roll-out pays for: after its first step for a reward that scores next states), the AUC with which the
+  reward tells the demonstrations' steps from each policy's, and whether it orders the expert above ``pi0:0.25``
+  above ``pi0:0.5`` above random there;
+- **simulator side** (gym envs): the reward per step of simulator episodes of the bundled expert, the expert with
+  30% random actions and random (``benchmarks.reward_ranking``'s roll-outs, so the same data and seed give its
+  ``default`` rows), and whether it orders them so;
+- **terminations**: the share of roll-outs the model ends by termination before the horizon, against the share of
+  the same starts from which the expert's own trajectory ends within as many steps; and the share of held-out
+  demonstration transitions that the model calls terminal, against their true share.
+
+``ICU-Sepsis-vaso`` and ``ICU-Sepsis-joint`` draw the clinician cohort of ``benchmarks.sepsis_reward`` (5 or 25
+actions); they have no simulator side (``benchmarks.sepsis_reward`` ranks the clinicians exactly). Rows go to
+``OUT/runs.jsonl`` as each run finishes (a rerun skips the runs there), the report to ``OUT/summary.json`` and
+``OUT/table.md``.
+
+    python -m benchmarks.contrast_diagnostics --envs CartPole-v1 MountainCar-v0 Acrobot-v1 --n-demos 10 100 --seeds 0 1
+    python -m benchmarks.contrast_diagnostics --envs ICU-Sepsis-vaso --seeds 0
+    python -m benchmarks.contrast_diagnostics --report-only
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch as th
+
+from benchmarks.methods import versions
+from benchmarks.reward_ranking import POLICIES, simulator_steps
+from sb3_batchirl import BatchIRL, LearnedReward
+from sb3_batchirl.cli.zoo import parse_overrides
+from sb3_batchirl.data.buffer import DemonstrationBuffer
+from sb3_batchirl.dynamics.ensemble import fit_dynamics
+from sb3_batchirl.irl import contrast as ctr
+from sb3_batchirl.irl.discriminator import fit_discriminator
+from sb3_batchirl.irl.reward_transform import fit_reward_transform, goal_states, transformed_reward
+from sb3_batchirl.rewards import transition_rewards
+
+RESULTS = Path(__file__).resolve().parent / "results" / "contrast_diagnostics"
+SEPSIS = {"ICU-Sepsis-vaso": "vaso", "ICU-Sepsis-joint": "joint"}
+#: The default contrast from most to least expert-like: a reward that knows the expert orders them so.
+MODEL_ORDER = ("pi0:0.25", "pi0:0.5", "random")
+
+
+def demonstrations(env_id: str, n_demos: int, seed: int) -> DemonstrationBuffer:
+    """The bundled demonstrations of ``benchmarks.reward_ranking``, or an ICU-Sepsis clinician cohort."""
+    if env_id in SEPSIS:
+        from benchmarks.sepsis_reward import cohort
+
+        return cohort(n_demos, seed, True, SEPSIS[env_id])
+    from sb3_batchirl.data.bundled import load_demonstrations
+
+    return load_demonstrations(env_id, n_trajectories=n_demos, seed=seed)
+
+
+def auc(positive: np.ndarray, negative: np.ndarray) -> float:
+    """P(a positive value > a negative one), ties counting one half (the Mann-Whitney statistic)."""
+    neg = np.sort(np.asarray(negative, dtype=np.float64))
+    pos = np.asarray(positive, dtype=np.float64)
+    below = np.searchsorted(neg, pos, side="left")
+    ties = np.searchsorted(neg, pos, side="right") - below
+    return float(np.mean(below + 0.5 * ties) / len(neg))
+
+
+def rollout_step_rewards(reward: LearnedReward, roll: ctr.ContrastRollouts) -> np.ndarray:
+    """What each step of a policy's roll-outs pays: a next-state reward scores the states the policy's actions led
+    to (after the first step), any other the roll-outs' own ``(s, a)``."""
+    if reward.next_state:
+        landed = roll.observations[roll.steps >= 1]
+        return transition_rewards(reward, landed, np.zeros(len(landed), dtype=np.int64), landed)
+    return transition_rewards(reward, roll.observations, roll.actions, roll.observations)
+
+
+def terminations(
+    rollouts: list[ctr.ContrastRollouts], train: DemonstrationBuffer, val: DemonstrationBuffer, settings: Any, seed: int
+) -> dict[str, Any]:
+    """Termination shares of the roll-outs and of the expert from the same starts; the model's on held-out rows."""
+    h = settings.horizon
+    lengths = train.trajectory_lengths()
+    ends = np.repeat(train.traj_ends, lengths)
+    ended = np.repeat(train.traj_terminated, lengths)
+    out: dict[str, Any] = {}
+    for roll in rollouts:
+        starts = roll.starts[roll.steps == 0]
+        alive = int(np.sum(roll.steps == h - 1))  # roll-outs that reached the horizon
+        # A roll-out ends early by termination or by the ensemble's disagreement (its `stopped` share)
+        out[roll.name] = (len(starts) - alive) / len(starts) - roll.stopped
+        # The expert's own trajectory from the same start, over the same h - 1 model steps
+        out.setdefault("expert", float(np.mean(ended[starts] & (ends[starts] - 1 <= starts + h - 2))))
+    model = fit_dynamics(
+        ctr.capped(train, settings, seed), settings.n_members, seed, n_features=settings.dynamics_features
+    )
+    held = ctr.capped(val, settings, seed).flat()
+    _, done, _ = model.step(held["observations"], held["actions"], np.random.default_rng(seed))
+    out["held_out_predicted"] = float(np.mean(done))
+    out["held_out_true"] = float(np.mean(held["terminations"]))
+    return out
+
+
+def run_one(env_id: str, n_demos: int, seed: int, overrides: dict[str, Any], episodes: int) -> dict[str, Any]:
+    """One model's contrast step and every figure of the module docstring."""
+    th.set_num_threads(1)
+    began = time.perf_counter()
+    demos = demonstrations(env_id, n_demos, seed)
+    model = BatchIRL("MlpPolicy", demos, seed=seed, device="cpu", **overrides).learn(total_timesteps=0)
+    train, val = model.run_state.train, model.run_state.val
+    assert model.tril is not None and model.feature_map is not None and train is not None and val is not None
+    if model.weight_method != "discriminator" or model.contrast is None:
+        raise ValueError("the diagnostics read the discriminator's reward: keep weight_method='discriminator'")
+    settings = ctr.ContrastSettings.from_kwargs(model.contrast_kwargs)
+    # The same call, with the same private generators, as BatchIRL's own contrast step
+    w, rollouts, basis = fit_discriminator(
+        model.contrast, train, val, model.tril.policy, model.feature_map, settings, seed, model.gamma
+    )
+    raw = LearnedReward(basis, w, model.observation_space, next_state=basis is not model.feature_map)
+    transform = fit_reward_transform(raw, train, model.reward_cap_quantile, model.reward_sign)
+    reward = transformed_reward(raw, transform)
+    flat = train.flat()
+    expert = transition_rewards(reward, flat["observations"], flat["actions"], flat["next_observations"])
+    goals = goal_states(train)
+    row: dict[str, Any] = {
+        "env": env_id,
+        "n_demos": n_demos,
+        "seed": seed,
+        "overrides": overrides,
+        "basis": "phi" if basis is model.feature_map else "quadratic",
+        "sign": transform["sign"],
+        "model_expert": float(np.mean(expert)),
+        "model_goal": float(np.mean(reward.all_actions(goals))) if len(goals) else None,
+    }
+    for roll in rollouts:
+        paid = rollout_step_rewards(reward, roll)
+        row[f"model_{roll.name}"], row[f"auc_{roll.name}"] = float(np.mean(paid)), auc(expert, paid)
+    order = ["expert", *[p for p in MODEL_ORDER if f"model_{p}" in row]]
+    row["model_ordered"] = bool(all(row[f"model_{a}"] > row[f"model_{b}"] for a, b in itertools.pairwise(order)))
+    row["terminations"] = terminations(rollouts, train, val, settings, seed)
+    if env_id not in SEPSIS:
+        for policy in POLICIES:
+            row[f"sim_{policy}"] = float(
+                np.mean(transition_rewards(reward, *simulator_steps(env_id, policy, episodes, seed)))
+            )
+        row["sim_ordered"] = bool(row["sim_expert"] > row["sim_expert_eps0.3"] > row["sim_random"])
+    row["seconds"] = time.perf_counter() - began
+    return row
+
+
+def _done(path: Path) -> set[tuple[str, int, int, str]]:
+    if not path.is_file():
+        return set()
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return {(r["env"], r["n_demos"], r["seed"], json.dumps(r["overrides"], sort_keys=True)) for r in rows}
+
+
+def _fmt(value: Any) -> str:
+    return "" if value is None else f"{value:.3f}"
+
+
+def markdown_table(rows: list[dict[str, Any]]) -> str:
+    """One line per run: the reward per step on the model side and the simulator side, and the terminations."""
+    head = (
+        "| env | demos | seed | basis / sign | model: expert / pi0:0.25 / pi0:0.5 / random (AUC vs random) | ordered "
+        "| simulator: expert / 30% random / random | ordered | ends early, model: expert / random "
+        "| held-out terminal: model / true |"
+    )
+    lines = [head, "|---|---:|---:|---|---|---|---|---|---|---|"]
+    for r in sorted(rows, key=lambda r: (r["env"], r["n_demos"], r["seed"], json.dumps(r["overrides"]))):
+        model = " / ".join(_fmt(r.get(f"model_{p}")) for p in ("expert", *MODEL_ORDER))
+        sim = " / ".join(_fmt(r.get(f"sim_{p}")) for p in POLICIES) if "sim_expert" in r else "-"
+        t = r["terminations"]
+        over = f" {json.dumps(r['overrides'])}" if r["overrides"] else ""
+        lines.append(
+            f"| {r['env']}{over} | {r['n_demos']} | {r['seed']} | {r['basis']} / {r['sign']} "
+            f"| {model} ({_fmt(r.get('auc_random'))}) | {'yes' if r['model_ordered'] else 'no'} | {sim} "
+            f"| {'yes' if r.get('sim_ordered') else ('-' if 'sim_expert' not in r else 'no')} "
+            f"| {_fmt(t['expert'])} / {_fmt(t.get('random'))} | {_fmt(t['held_out_predicted'])} / "
+            f"{_fmt(t['held_out_true'])} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def report(out: Path, settings: dict[str, Any]) -> None:
+    """``summary.json`` (every row, the settings, the versions) and ``table.md`` from ``runs.jsonl``."""
+    path = out / "runs.jsonl"
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
+    summary = {"settings": settings, "versions": versions(), "rows": rows}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (out / "table.md").write_text(markdown_table(rows))
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--envs", nargs="+", default=["CartPole-v1", "MountainCar-v0", "Acrobot-v1"])
+    parser.add_argument("--n-demos", nargs="+", type=int, default=[10, 100], help="ICU-Sepsis: patients")
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
+    parser.add_argument("--episodes", type=int, default=10, help="simulator episodes per policy")
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY:VALUE", help="BatchIRL overrides")
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--report-only", action="store_true")
+    args = parser.parse_args(argv)
+    overrides = parse_overrides(args.set)
+    args.out.mkdir(parents=True, exist_ok=True)
+    if not args.report_only:
+        done = _done(args.out / "runs.jsonl")
+        for seed in args.seeds:
+            for env_id in args.envs:
+                for n in args.n_demos:
+                    if (env_id, n, seed, json.dumps(overrides, sort_keys=True)) in done:
+                        continue
+                    row = run_one(env_id, n, seed, overrides, args.episodes)
+                    with (args.out / "runs.jsonl").open("a") as log:
+                        log.write(json.dumps(row) + "\n")
+                    print(json.dumps(row), flush=True)
+    report(args.out, {"episodes": args.episodes})
+    print((args.out / "table.md").read_text())
+
+
+if __name__ == "__main__":
+    main()

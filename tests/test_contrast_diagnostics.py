@@ -1,0 +1,68 @@
+"""The contrast diagnostics benchmark's statistics, on inputs whose answers are known."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from gymnasium import spaces
+
+from benchmarks.contrast_diagnostics import auc, markdown_table, terminations
+from sb3_batchirl.data import DemonstrationBuffer
+from sb3_batchirl.irl import contrast as ctr
+
+
+@pytest.mark.parametrize(
+    ("positive", "negative", "expected"),
+    [([1.0, 2.0], [0.0], 1.0), ([0.0], [1.0, 2.0], 0.0), ([0.0], [0.0], 0.5), ([0.0, 2.0], [1.0, 1.0], 0.5)],
+)
+def test_auc_counts_pairs_and_halves_ties(positive: list[float], negative: list[float], expected: float) -> None:
+    assert auc(np.array(positive), np.array(negative)) == expected
+
+
+def _line_demos() -> DemonstrationBuffer:
+    """Two trajectories on states 0..3, each walking right and ending by termination at 3 (3 steps each)."""
+    obs = np.array([0, 1, 2, 0, 1, 2])
+    return DemonstrationBuffer(
+        spaces.Discrete(4),
+        spaces.Discrete(2),
+        observations=obs,
+        actions=np.ones(6, dtype=np.int64),
+        next_observations=obs + 1,
+        terminations=np.array([False, False, True, False, False, True]),
+        truncations=np.zeros(6, dtype=bool),
+    )
+
+
+def test_termination_shares_of_the_rollouts_and_of_the_expert() -> None:
+    demos = _line_demos()
+    settings = ctr.ContrastSettings(horizon=3, n_starts=4, n_members=2)
+    # Four roll-outs from data transitions 0, 1, 2, 2: two reach the horizon (steps 0-2), one ends after one step
+    # by the disagreement (stopped 1/4), one after one step by termination
+    steps = np.array([0, 0, 0, 0, 1, 1, 1, 2, 2])
+    starts = np.array([0, 1, 2, 2, 0, 1, 2, 0, 1])
+    roll = ctr.ContrastRollouts("random", np.zeros(9), np.zeros(9), np.zeros(9), steps, starts, stopped=0.25)
+    out = terminations([roll], demos, demos, settings, seed=0)
+    assert out["random"] == pytest.approx(0.25)
+    # The expert from transitions 0, 1, 2, 2 ends within 2 steps from 1 and from 2 (twice): 3 of 4
+    assert out["expert"] == pytest.approx(0.75)
+    assert out["held_out_true"] == pytest.approx(2 / 6)
+
+
+def test_the_table_has_one_line_per_run() -> None:
+    row = {
+        "env": "Acrobot-v1",
+        "n_demos": 10,
+        "seed": 0,
+        "overrides": {},
+        "basis": "quadratic",
+        "sign": "cost",
+        "model_expert": -0.5,
+        "model_pi0:0.25": -0.6,
+        "model_pi0:0.5": -0.7,
+        "model_random": -0.8,
+        "auc_random": 0.9,
+        "model_ordered": True,
+        "terminations": {"expert": 0.1, "random": 0.05, "held_out_predicted": 0.01, "held_out_true": 0.02},
+    }
+    lines = markdown_table([row, {**row, "seed": 1, "sim_expert": -0.5, "sim_expert_eps0.3": -0.6}]).splitlines()
+    assert len(lines) == 4 and "-0.500 / -0.600 / -0.700 / -0.800 (0.900)" in lines[2]
