@@ -363,7 +363,13 @@ def contrast_diagnostics(g: ModuleType) -> Blocks:
     return {
         "facts": "\n".join(facts),
         "table": g._md_table("contrast_diagnostics/table.md"),
-        "files": g._files("contrast_diagnostics/summary.json", "contrast_diagnostics/runs.jsonl"),
+        "transfer": g._md_table("transfer_initial_share/table.md"),
+        "files": g._files(
+            "contrast_diagnostics/summary.json",
+            "contrast_diagnostics/runs.jsonl",
+            "transfer_initial_share/summary.json",
+            "transfer_initial_share/runs.csv",
+        ),
         "versions": g._versions(d.get("versions")),
     }
 
