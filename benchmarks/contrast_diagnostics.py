@@ -86,7 +86,11 @@ def rollout_step_rewards(reward: LearnedReward, roll: ctr.ContrastRollouts) -> n
 
 
 def terminations(
-    rollouts: list[ctr.ContrastRollouts], train: DemonstrationBuffer, val: DemonstrationBuffer, settings: Any, seed: int
+    rollouts: list[ctr.ContrastRollouts],
+    train: DemonstrationBuffer,
+    val: DemonstrationBuffer,
+    settings: ctr.ContrastSettings,
+    seed: int,
 ) -> dict[str, Any]:
     """Termination shares of the roll-outs and of the expert from the same starts; the model's on held-out rows."""
     h = settings.horizon
