@@ -13,6 +13,11 @@ and reports, for ``model.learned_reward``'s transform of that reward:
 - **simulator side** (gym envs): the reward per step of simulator episodes of the bundled expert, the expert with
   30% random actions and random (``benchmarks.reward_ranking``'s roll-outs, so the same data and seed give its
   ``default`` rows), and whether it orders them so;
+- **fixed horizon** (gym envs): the same, with the same episode seeds, in the task's fixed-horizon version
+  (:mod:`sb3_batchirl.envs.fixed_horizon`), where every episode lasts the time limit: a policy's mean is then its
+  return over the horizon, which adding a constant to the reward shifts alike for every policy. In the original
+  task a policy's episode ends where the task does, and the per-step mean does not see how soon that is (the true
+  reward, a constant per step, ties all three there);
 - **terminations**: the share of roll-outs the model ends by termination before the horizon, against the share of
   the same starts from which the expert's own trajectory ends within as many steps; and the share of held-out
   demonstration transitions that the model calls terminal, against their true share.
@@ -45,6 +50,7 @@ from sb3_batchirl import BatchIRL, LearnedReward
 from sb3_batchirl.cli.zoo import parse_overrides
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.dynamics.ensemble import fit_dynamics
+from sb3_batchirl.envs.fixed_horizon import FIXED_HORIZON_OF
 from sb3_batchirl.irl import contrast as ctr
 from sb3_batchirl.irl.discriminator import fit_discriminator
 from sb3_batchirl.irl.reward_transform import fit_reward_transform, goal_states, transformed_reward
@@ -54,6 +60,8 @@ RESULTS = Path(__file__).resolve().parent / "results" / "contrast_diagnostics"
 SEPSIS = {"ICU-Sepsis-vaso": "vaso", "ICU-Sepsis-joint": "joint"}
 #: The default contrast from most to least expert-like: a reward that knows the expert orders them so.
 MODEL_ORDER = ("pi0:0.25", "pi0:0.5", "random")
+#: The simulator sides: the original task, and its fixed-horizon version.
+SIDES = ("sim", "fh")
 
 
 def demonstrations(env_id: str, n_demos: int, seed: int) -> DemonstrationBuffer:
@@ -153,20 +161,28 @@ def run_one(env_id: str, n_demos: int, seed: int, overrides: dict[str, Any], epi
     row["model_ordered"] = bool(all(row[f"model_{a}"] > row[f"model_{b}"] for a, b in itertools.pairwise(order)))
     row["terminations"] = terminations(rollouts, train, val, settings, seed)
     if env_id not in SEPSIS:
-        for policy in POLICIES:
-            row[f"sim_{policy}"] = float(
-                np.mean(transition_rewards(reward, *simulator_steps(env_id, policy, episodes, seed)))
-            )
-        row["sim_ordered"] = bool(row["sim_expert"] > row["sim_expert_eps0.3"] > row["sim_random"])
+        for side, play_in in (("sim", env_id), ("fh", FIXED_HORIZON_OF[env_id])):
+            for policy in POLICIES:
+                steps = simulator_steps(env_id, policy, episodes, seed, play_in=play_in)
+                row[f"{side}_{policy}"] = float(np.mean(transition_rewards(reward, *steps)))
+            row[f"{side}_ordered"] = bool(row[f"{side}_expert"] > row[f"{side}_expert_eps0.3"] > row[f"{side}_random"])
     row["seconds"] = time.perf_counter() - began
     return row
 
 
+def _key(row: dict[str, Any]) -> tuple[str, int, int, str]:
+    return row["env"], row["n_demos"], row["seed"], json.dumps(row["overrides"], sort_keys=True)
+
+
+def read_rows(path: Path) -> list[dict[str, Any]]:
+    """The rows of ``runs.jsonl``, the last one of each run where a run was made again."""
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
+    return list({_key(r): r for r in rows}.values())
+
+
 def _done(path: Path) -> set[tuple[str, int, int, str]]:
-    if not path.is_file():
-        return set()
-    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-    return {(r["env"], r["n_demos"], r["seed"], json.dumps(r["overrides"], sort_keys=True)) for r in rows}
+    # A gym row without the fixed-horizon side was made before that side existed: it is made again, whole
+    return {_key(r) for r in read_rows(path) if r["env"] in SEPSIS or "fh_expert" in r}
 
 
 def _fmt(value: Any) -> str:
@@ -177,29 +193,28 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
     """One line per run: the reward per step on the model side and the simulator side, and the terminations."""
     head = (
         "| env | demos | seed | basis / sign | model: expert / pi0:0.25 / pi0:0.5 / random (AUC vs random) | ordered "
-        "| simulator: expert / 30% random / random | ordered | ends early, model: expert / random "
-        "| held-out terminal: model / true |"
+        "| simulator: expert / 30% random / random | ordered | fixed horizon: expert / 30% random / random | ordered "
+        "| ends early, model: expert / random | held-out terminal: model / true |"
     )
-    lines = [head, "|---|---:|---:|---|---|---|---|---|---|---|"]
+    lines = [head, "|---|---:|---:|---|---|---|---|---|---|---|---|---|"]
     for r in sorted(rows, key=lambda r: (r["env"], r["n_demos"], r["seed"], json.dumps(r["overrides"]))):
         model = " / ".join(_fmt(r.get(f"model_{p}")) for p in ("expert", *MODEL_ORDER))
-        sim = " / ".join(_fmt(r.get(f"sim_{p}")) for p in POLICIES) if "sim_expert" in r else "-"
+        sides = [" / ".join(_fmt(r.get(f"{s}_{p}")) for p in POLICIES) if f"{s}_expert" in r else "-" for s in SIDES]
+        ordered = [("yes" if r.get(f"{s}_ordered") else "no") if f"{s}_expert" in r else "-" for s in SIDES]
         t = r["terminations"]
         over = f" {json.dumps(r['overrides'])}" if r["overrides"] else ""
         lines.append(
             f"| {r['env']}{over} | {r['n_demos']} | {r['seed']} | {r['basis']} / {r['sign']} "
-            f"| {model} ({_fmt(r.get('auc_random'))}) | {'yes' if r['model_ordered'] else 'no'} | {sim} "
-            f"| {'yes' if r.get('sim_ordered') else ('-' if 'sim_expert' not in r else 'no')} "
-            f"| {_fmt(t['expert'])} / {_fmt(t.get('random'))} | {_fmt(t['held_out_predicted'])} / "
-            f"{_fmt(t['held_out_true'])} |"
+            f"| {model} ({_fmt(r.get('auc_random'))}) | {'yes' if r['model_ordered'] else 'no'} "
+            f"| {sides[0]} | {ordered[0]} | {sides[1]} | {ordered[1]} | {_fmt(t['expert'])} / {_fmt(t.get('random'))} "
+            f"| {_fmt(t['held_out_predicted'])} / {_fmt(t['held_out_true'])} |"
         )
     return "\n".join(lines) + "\n"
 
 
 def report(out: Path, settings: dict[str, Any]) -> None:
     """``summary.json`` (every row, the settings, the versions) and ``table.md`` from ``runs.jsonl``."""
-    path = out / "runs.jsonl"
-    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
+    rows = read_rows(out / "runs.jsonl")
     summary = {"settings": settings, "versions": versions(), "rows": rows}
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     (out / "table.md").write_text(markdown_table(rows))

@@ -65,10 +65,13 @@ FIELDS = [
 ]
 
 
-def simulator_steps(env_id: str, policy: str, episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Observations, actions and next observations of ``episodes`` simulator episodes of ``policy`` (the expert
-    with a share of uniform random actions: 0, 0.3 or 1)."""
-    env = gym.make(env_id)
+def simulator_steps(
+    env_id: str, policy: str, episodes: int, seed: int, play_in: str | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Observations, actions and next observations of ``episodes`` simulator episodes of ``policy`` (``env_id``'s
+    bundled expert with a share of uniform random actions: 0, 0.3 or 1), played in ``play_in`` (default
+    ``env_id``; e.g. its fixed-horizon version, whose episodes match ``env_id``'s until those would end)."""
+    env = gym.make(play_in or env_id)
     expert = load_expert(env_id)
     rng = np.random.default_rng(seed)
     obs_rows, act_rows, next_rows = [], [], []

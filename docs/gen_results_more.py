@@ -352,6 +352,8 @@ def contrast_diagnostics(g: ModuleType) -> Blocks:
         )
         if "sim_expert" in rows[0]:
             line += f", on the simulator in {sum(r['sim_ordered'] for r in rows)}"
+        if "fh_expert" in rows[0]:
+            line += f", at a fixed horizon in {sum(r['fh_ordered'] for r in rows)}"
         aucs = [r["auc_random"] for r in rows]
         t = [r["terminations"] for r in rows]
         line += (

@@ -66,3 +66,16 @@ def test_the_table_has_one_line_per_run() -> None:
     }
     lines = markdown_table([row, {**row, "seed": 1, "sim_expert": -0.5, "sim_expert_eps0.3": -0.6}]).splitlines()
     assert len(lines) == 4 and "-0.500 / -0.600 / -0.700 / -0.800 (0.900)" in lines[2]
+
+
+def test_fixed_horizon_episodes_follow_the_original_then_run_to_the_limit() -> None:
+    from benchmarks.reward_ranking import simulator_steps
+    from sb3_batchirl.envs.fixed_horizon import FIXED_HORIZON_OF
+
+    # Random on CartPole falls within tens of steps; its fixed-horizon episode replays those steps, then goes on
+    short = simulator_steps("CartPole-v1", "random", 1, seed=3)
+    long = simulator_steps("CartPole-v1", "random", 1, seed=3, play_in=FIXED_HORIZON_OF["CartPole-v1"])
+    n = len(short[0])
+    assert n < 100 and len(long[0]) == 500
+    for original, fixed in zip(short, long, strict=True):
+        np.testing.assert_array_equal(original, fixed[:n])

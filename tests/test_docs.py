@@ -83,5 +83,8 @@ def test_the_contrast_page_counts_the_result_files_rows() -> None:
     gen = _gen_results()
     rows = [r for r in gen._load("contrast_diagnostics/summary.json")["rows"] if r["env"] == "Acrobot-v1"]
     default = [r for r in rows if not r["overrides"]]
-    line = f"ordered on the model's roll-outs in {sum(r['model_ordered'] for r in default)}, on the simulator in "
-    assert line + f"{sum(r['sim_ordered'] for r in default)};" in gen.render("contrast_diagnostics")
+    line = (
+        f"ordered on the model's roll-outs in {sum(r['model_ordered'] for r in default)}, on the simulator in "
+        f"{sum(r['sim_ordered'] for r in default)}, at a fixed horizon in {sum(r['fh_ordered'] for r in default)};"
+    )
+    assert line in gen.render("contrast_diagnostics")
