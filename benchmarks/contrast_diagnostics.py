@@ -15,7 +15,8 @@ and reports, for ``model.learned_reward``'s transform of that reward:
   ``default`` rows), and whether it orders them so;
 - **fixed horizon** (gym envs): the same, with the same episode seeds, in the task's fixed-horizon version
   (:mod:`sb3_batchirl.envs.fixed_horizon`), where every episode lasts the time limit: a policy's mean is then its
-  return over the horizon, which adding a constant to the reward shifts alike for every policy. In the original
+  return over the horizon divided by the horizon, which adding a constant to the reward shifts alike for every
+  policy. In the original
   task a policy's episode ends where the task does, and the per-step mean does not see how soon that is (the true
   reward, a constant per step, ties all three there);
 - **terminations**: the share of roll-outs the model ends by termination before the horizon, against the share of
