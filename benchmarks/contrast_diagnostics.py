@@ -16,9 +16,8 @@ and reports, for ``model.learned_reward``'s transform of that reward:
 - **fixed horizon** (gym envs): the same, with the same episode seeds, in the task's fixed-horizon version
   (:mod:`sb3_batchirl.envs.fixed_horizon`), where every episode lasts the time limit: a policy's mean is then its
   return over the horizon divided by the horizon, which adding a constant to the reward shifts alike for every
-  policy. In the original
-  task a policy's episode ends where the task does, and the per-step mean does not see how soon that is (the true
-  reward, a constant per step, ties all three there);
+  policy. In the original task a policy's episode ends where the task does, and the per-step mean does not see how
+  soon that is (the true reward, a constant per step, ties all three there);
 - **terminations**: the share of roll-outs the model ends by termination before the horizon, against the share of
   the same starts from which the expert's own trajectory ends within as many steps; and the share of held-out
   demonstration transitions that the model calls terminal, against their true share.
@@ -176,14 +175,12 @@ def _key(row: dict[str, Any]) -> tuple[str, int, int, str]:
 
 
 def read_rows(path: Path) -> list[dict[str, Any]]:
-    """The rows of ``runs.jsonl``, the last one of each run where a run was made again."""
-    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
-    return list({_key(r): r for r in rows}.values())
+    """The rows of ``runs.jsonl`` (none if it does not exist)."""
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
 
 
 def _done(path: Path) -> set[tuple[str, int, int, str]]:
-    # A gym row without the fixed-horizon side was made before that side existed: it is made again, whole
-    return {_key(r) for r in read_rows(path) if r["env"] in SEPSIS or "fh_expert" in r}
+    return {_key(r) for r in read_rows(path)}
 
 
 def _fmt(value: Any) -> str:
