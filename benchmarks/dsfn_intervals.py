@@ -1,19 +1,19 @@
 """Does DSFN know what it does not know? Its intervals and support score against Monte Carlo.
 
-For each task, number of demonstrations and seed, one BatchIRL run (default settings) gives the data split,
-``pi_0`` (TRIL), the IRL iterates, the reward weights ``w`` and their basis ``phi`` (``model.reward_features``), so
-that ``w . mu`` is a policy's value under the learned (raw) reward. A fresh DSFN with BatchIRL's estimator
-settings and a dynamics ensemble fitted on the same training split (``WALK_DYNAMICS``; the walks last
-the task's time limit, as the Monte-Carlo returns do) is then warm-started through the policy set in order: the
-bundled expert, ``pi_0``, every iterate, the expert with 10% and 30% uniformly random actions, uniform random and
-"always action 0". Each result (``mu``, the nominal-90% interval, ``support``, whether
+For each task, number of demonstrations and seed, one BatchIRL run (default settings, or those of ``--set``, recorded
+in the case file as ``overrides``) gives the data split, ``pi_0`` (TRIL), the IRL iterates, the reward weights ``w``
+and their basis ``phi`` (``model.reward_features``), so that ``w . mu`` is a policy's value under the learned (raw)
+reward. A fresh DSFN with BatchIRL's estimator settings and a dynamics ensemble fitted on the same training split
+(``WALK_DYNAMICS``; the walks last the task's time limit, as the Monte-Carlo returns do) is then warm-started through
+the policy set in order: the bundled expert, ``pi_0``, every iterate, the expert with 10% and 30% uniformly random
+actions, uniform random and "always action 0". Each result (``mu``, the nominal-90% interval, ``support``, whether
 :class:`~sb3_batchirl.dsfn.LowSupportWarning` fired, the time and the parts of it spent on the interval and on the
 model walks, and the network's own estimate ``mu_network``) is written beside the Monte-Carlo ``mu`` of the same
 policy rolled out from the data's start states (``--mc-episodes`` episodes per start for stochastic policies, one
 otherwise; as many model walks per start for every policy).
 
-One JSON file per case under ``--out-dir`` (a case already there is skipped: the run resumes); ``summary.json``
-pools every file found there. Run:
+One JSON file per case under ``--out-dir`` (a case already there is skipped: the run resumes; one made with other
+``--set`` overrides stops the run, naming them); ``summary.json`` pools every file found there. Run:
 
     nice -n 10 python -m benchmarks.dsfn_intervals --n-trajectories 100 --seeds 0,1,2
 """
@@ -32,6 +32,7 @@ import numpy as np
 import torch as th
 
 from benchmarks.dsfn_accuracy import epsilon_greedy
+from sb3_batchirl.cli.zoo import parse_overrides
 from sb3_batchirl.data.bundled import load_demonstrations
 from sb3_batchirl.data.experts import load_expert
 from sb3_batchirl.dsfn import DSFN, LowSupportWarning
@@ -77,7 +78,7 @@ def run_case(env_id: str, n_trajectories: int, seed: int, args: argparse.Namespa
     began = time.perf_counter()
     demos = load_demonstrations(env_id).subsample(n_trajectories, seed=seed)
     options = {} if args.n_iterations is None else {"n_iterations": args.n_iterations}
-    model = BatchIRL("MlpPolicy", demos, seed=seed, device="cpu", **options).learn()
+    model = BatchIRL("MlpPolicy", demos, seed=seed, device="cpu", **{**args.overrides, **options}).learn()
     irl_seconds = time.perf_counter() - began
     train, fm, val = model.run_state.train, model.reward_features, model.run_state.val
     assert train is not None and fm is not None and val is not None  # learn() made them
@@ -129,6 +130,7 @@ def run_case(env_id: str, n_trajectories: int, seed: int, args: argparse.Namespa
         "env": env_id,
         "n_trajectories": n_trajectories,
         "seed": seed,
+        "overrides": args.overrides,
         "n_train_trajectories": train.n_trajectories,
         "gamma": model.gamma,
         "weights": model.weights.tolist(),
@@ -228,15 +230,25 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--n-iterations", type=int, default=None, help="BatchIRL iterations; default BatchIRL's")
     parser.add_argument("--mc-episodes", type=int, default=10, help="simulated episodes per start (stochastic)")
     parser.add_argument("--out-dir", default=str(OUT))
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY:VALUE", help="BatchIRL overrides")
     parser.add_argument("--summary-only", action="store_true", help="summarise the cases already written")
     args = parser.parse_args(argv)
+    args.overrides = parse_overrides(args.set)
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     for n in (int(x) for x in args.n_trajectories.split(",")):
         for seed in (int(x) for x in args.seeds.split(",")):
             for env_id in args.envs.split(","):
                 path = out / f"{env_id}_n{n}_seed{seed}.json"
-                if args.summary_only or path.exists():
+                if args.summary_only:
+                    continue
+                if path.exists():
+                    made_with = json.loads(path.read_text()).get("overrides", {})
+                    if made_with != args.overrides:
+                        raise SystemExit(
+                            f"error: {path} was made with BatchIRL overrides {made_with}, not {args.overrides}: "
+                            "pass the same --set, or another --out-dir"
+                        )
                     continue
                 case = run_case(env_id, n, seed, args)
                 path.write_text(json.dumps(case) + "\n")

@@ -1,9 +1,9 @@
 """Where do the model walks' ranking errors come from? The walks alone, in variants, against the cases' Monte Carlo.
 
-``benchmarks.dsfn_intervals`` writes, per case, the Monte-Carlo ``mu`` of every policy of its set. This script
-re-runs the case's BatchIRL (deterministic on a CPU; the weights are checked against the case file) and walks every
-policy of the same set (:func:`~sb3_batchirl.dsfn.model_continuation.model_continuation`, the walk DSFN's ``mu``
-comes from, before the feasible-box clamp) under each variant:
+``benchmarks.dsfn_intervals`` writes, per case, the Monte-Carlo ``mu`` of every policy of its set. This script re-runs
+the case's BatchIRL (at the case file's ``overrides``; deterministic on a CPU; the weights are checked against the
+case file) and walks every policy of the same set (:func:`~sb3_batchirl.dsfn.model_continuation.model_continuation`,
+the walk DSFN's ``mu`` comes from, before the feasible-box clamp) under each variant:
 
 - ``default``: the walks' own ensemble (``WALK_DYNAMICS``) and termination rule (the data's nearest next states);
 - ``features_4096``: members with 4,096 random features instead of 2,048;
@@ -72,7 +72,8 @@ def run_case(env_id: str, n_trajectories: int, seed: int, cases: Path) -> dict[s
     th.set_num_threads(1)
     case = json.loads((cases / f"{env_id}_n{n_trajectories}_seed{seed}.json").read_text())
     demos = load_demonstrations(env_id).subsample(n_trajectories, seed=seed)
-    model = BatchIRL("MlpPolicy", demos, seed=seed, device="cpu", verbose=0).learn()
+    overrides = case.get("overrides", {})  # the case's own BatchIRL settings, so its Monte Carlo applies
+    model = BatchIRL("MlpPolicy", demos, seed=seed, device="cpu", verbose=0, **overrides).learn()
     train, fm, w = model.run_state.train, model.reward_features, model.weights
     assert train is not None and fm is not None  # learn() made them
     if not np.allclose(w, case["weights"]):

@@ -223,7 +223,8 @@ def main(argv: list[str] | None = None) -> None:
     if args.cost:
         result, rows = cost(episodes=args.episodes)
         (args.out / "cost.json").write_text(json.dumps(result, indent=2) + "\n")
-        _append(path, rows)
+        done = _done(path)  # a model already there keeps its one row
+        _append(path, [r for r in rows if (r["env"], r["n_trajectories"], r["seed"], r["config"]) not in done])
         print(json.dumps(result))
         return
     done = _done(path)

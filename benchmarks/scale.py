@@ -1,4 +1,4 @@
-"""Scale: BatchIRL with default settings on the bundled CartPole-v1 trajectories tiled to N transitions.
+"""Scale: BatchIRL (default settings, or ``--set`` overrides) on the bundled CartPole-v1 trajectories tiled to N.
 
 The 100 bundled expert trajectories (50k transitions) are repeated, whole trajectories at a time, until there
 are N transitions (the last copy cut by a time limit where N is not a multiple), so every size holds the same
@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 import torch as th
 
+from sb3_batchirl.cli.zoo import parse_overrides
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.data.bundled import load_demonstrations
 
@@ -89,9 +90,15 @@ def _peak_rss_mb() -> float:
 
 
 def run_size(
-    n_transitions: int | None, seed: int = 0, episodes: int = 20, verbose: int = 0, memory_only: bool = False
+    n_transitions: int | None,
+    seed: int = 0,
+    episodes: int = 20,
+    verbose: int = 0,
+    memory_only: bool = False,
+    overrides: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """One default BatchIRL run on the tiled data (None: the bundled 100 trajectories as they are).
+    """One BatchIRL run on the tiled data (None: the bundled 100 trajectories as they are), at the defaults or with
+    ``overrides``.
 
     Meant for a fresh process (see :func:`run_isolated`).
     """
@@ -108,8 +115,8 @@ def run_size(
     rss_data = _peak_rss_mb()
     load_before = os.getloadavg()[0]
     learn_began, cpu_began = time.perf_counter(), time.process_time()
-    budgets = MEMORY_ONLY if memory_only else {}
-    model = BatchIRL("MlpPolicy", buffer, seed=seed, device="cpu", verbose=verbose, **budgets).learn()
+    settings = {**(overrides or {}), **(MEMORY_ONLY if memory_only else {})}
+    model = BatchIRL("MlpPolicy", buffer, seed=seed, device="cpu", verbose=verbose, **settings).learn()
     learn_seconds, learn_cpu = time.perf_counter() - learn_began, time.process_time() - cpu_began
     env = gym.make(ENV_ID)
     env.reset(seed=10_000 + seed)
@@ -143,13 +150,19 @@ def run_size(
 ONE_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
-def run_isolated(n_transitions: int | None, seed: int, verbose: int, memory_only: bool = False) -> dict[str, Any]:
+def run_isolated(
+    n_transitions: int | None,
+    seed: int,
+    verbose: int,
+    memory_only: bool = False,
+    overrides: dict[str, Any] | None = None,
+) -> dict[str, Any]:
     """:func:`run_size` in a fresh spawned process, so the peak RSS is that run's alone; its numpy BLAS runs on one
     thread (:data:`ONE_THREAD`)."""
     for name, value in ONE_THREAD.items():
         os.environ.setdefault(name, value)  # the spawned process inherits the environment before it loads numpy
     with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
-        return pool.submit(run_size, n_transitions, seed, 20, verbose, memory_only).result()
+        return pool.submit(run_size, n_transitions, seed, 20, verbose, memory_only, overrides).result()
 
 
 def print_table(rows: Sequence[dict[str, Any]]) -> None:
@@ -178,13 +191,15 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     parser.add_argument("--memory-only", action="store_true", help="tiny step budgets: the peak RSS only")
     parser.add_argument("--out-dir", default=str(RESULTS))
     parser.add_argument("--out-name", default="scale.json")
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY:VALUE", help="BatchIRL overrides")
     args = parser.parse_args(argv)
+    overrides = parse_overrides(args.set)
     out = Path(args.out_dir) / args.out_name
     out.parent.mkdir(parents=True, exist_ok=True)
     sizes: list[int | None] = ([] if args.no_reference else [None]) + list(args.sizes)
     rows: list[dict[str, Any]] = []
     for n in sizes:
-        rows.append(run_isolated(n, args.seed, args.verbose, args.memory_only))
+        rows.append(run_isolated(n, args.seed, args.verbose, args.memory_only, overrides))
         print_table(rows[-1:])
         meta = {"machine": platform.machine(), "cpu_count": multiprocessing.cpu_count(), "torch": th.__version__}
         out.write_text(

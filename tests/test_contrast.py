@@ -140,7 +140,7 @@ def test_rollouts_end_at_terminal_states_and_stop_where_the_model_is_unsure() ->
     assert roll.stopped > 0.4 and set(np.unique(roll.observations)) <= {1, 2, 3, 4, 5}
 
 
-@pytest.mark.parametrize("share", [0.0, 0.3, 1.0])
+@pytest.mark.parametrize("share", [0.0, 0.3, 0.5, 1.0])
 def test_a_share_of_rollouts_starts_where_the_trajectories_start(share: float) -> None:
     demos = chain_demos()
     settings = ctr.ContrastSettings(horizon=3, n_starts=200, initial_share=share)
@@ -148,13 +148,13 @@ def test_a_share_of_rollouts_starts_where_the_trajectories_start(share: float) -
     first = roll.starts[roll.steps == 0]
     n_initial = round(share * 200)
     assert np.isin(first[:n_initial], demos.traj_starts).all()
-    if share == 0.0:  # no share: the uniform draw over every data state, as without the setting
+    if share < 1.0:  # the rest: the uniform draw over every data state
+        assert np.isin(first[n_initial:], demos.traj_starts).mean() < 1.0
+    if share == 0.5:  # the default
         (plain,) = ctr.rollout_contrast(
             ("random",), demos, demos, None, ctr.ContrastSettings(horizon=3, n_starts=200), seed=1, model=ExactChain()
         )
         np.testing.assert_array_equal(roll.observations, plain.observations)
-    elif share < 1.0:
-        assert np.isin(first[n_initial:], demos.traj_starts).mean() < 1.0
 
 
 def test_disagreement_grows_off_the_data() -> None:

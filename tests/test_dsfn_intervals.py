@@ -1,8 +1,10 @@
-"""DSFN's intervals and support score against a stochastic tabular MDP with closed-form ``mu^pi``."""
+"""DSFN's intervals and support score on a tabular MDP with closed-form ``mu^pi``; the benchmark's resume guard."""
 
 from __future__ import annotations
 
+import json
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -139,3 +141,13 @@ def test_start_observations_off_the_data_are_not_covered_and_bad_levels_are_refu
             result.interval(level)
     with pytest.raises(ValueError, match="min_support"):
         DSFN(expert_data(3, seed=2), onehot_features(N_S, N_A), min_support=1.5, device="cpu")
+
+
+def test_the_benchmark_refuses_to_resume_a_case_made_with_other_settings(tmp_path: Path) -> None:
+    from benchmarks import dsfn_intervals
+
+    case = {"env": "CartPole-v1", "n_trajectories": 10, "seed": 0, "overrides": {}, "rows": []}
+    (tmp_path / "CartPole-v1_n10_seed0.json").write_text(json.dumps(case) + "\n")
+    common = ["--envs", "CartPole-v1", "--n-trajectories", "10", "--seeds", "0", "--out-dir", str(tmp_path)]
+    with pytest.raises(SystemExit, match=r"made with BatchIRL overrides \{\}, not \{'contrast_kwargs'"):
+        dsfn_intervals.main([*common, "--set", "contrast_kwargs.initial_share:0.0"])

@@ -77,12 +77,12 @@ class ContrastSettings:
         and a falling pole that drove the cart away met the reward's upper clip
     :param background_width: the background states' std, in units of the expert states' std per entry
     :param initial_share: this share of the ``n_starts`` roll-outs starts from the trajectories' first states (drawn
-        uniformly among them) instead of any data state: the contrast then also holds where a policy goes from the
-        start, not only where it strays from the expert's path. 0 (the default) starts every roll-out from a data
-        state drawn uniformly. Measured on Acrobot (``benchmarks/contrast_diagnostics.py``, 10 and 100
-        demonstrations, seeds 0-4): at 0.5 a random policy's reward per step on the simulator fell below the
-        expert's in all 10 models, by 0.06 to 0.18 (at 0: in 8 of 10), but the expert with 30% random actions
-        still scored above the expert in 6 of 10, so the full ranking held in 4 of 10 (at 0: 3 of 10)
+        uniformly among them), the rest from any data state drawn uniformly: the contrast then also holds where a
+        policy goes from the start, not only where it strays from the expert's path. Measured
+        (``benchmarks/contrast_diagnostics.py``, 3 tasks x 10 and 100 demonstrations x seeds 0-4): at 0.5 the reward
+        ranks expert > expert with 30% random actions > random on the simulator in 24 of 30 models (28 of 30 at a
+        fixed horizon) and the expert above random in all 30 (at 0: 23, 26 and 28 of 30). Fresh DQN on fixed-horizon
+        CartPole (100 demonstrations, 3 seeds) scored 1.00 on the reward at 0.5 and 0.66 at 0
     :param max_fit_transitions: the dynamics ensemble and the discriminator's expert side are fitted on at most
         this many training transitions, and the stopping threshold is calibrated on at most this many held-out
         ones (whole trajectories drawn with the seed; all of them below it, so small data are unaffected). Both
@@ -101,7 +101,7 @@ class ContrastSettings:
     discriminator_features: str = "auto"
     background_share: float = 0.2
     background_width: float = 3.0
-    initial_share: float = 0.0
+    initial_share: float = 0.5
     max_fit_transitions: int = 200_000
 
     @classmethod
