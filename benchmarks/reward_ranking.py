@@ -158,11 +158,15 @@ def _append(path: Path, rows: list[dict[str, Any]]) -> None:
         writer.writerows(rows)
 
 
+def _key(row: dict[str, Any]) -> tuple[str, int, int, str]:
+    return row["env"], int(row["n_trajectories"]), int(row["seed"]), row["config"]
+
+
 def _done(path: Path) -> set[tuple[str, int, int, str]]:
     if not path.is_file():
         return set()
     with path.open() as handle:
-        return {(r["env"], int(r["n_trajectories"]), int(r["seed"]), r["config"]) for r in csv.DictReader(handle)}
+        return {_key(r) for r in csv.DictReader(handle)}
 
 
 def summarise(path: Path) -> dict[str, Any]:
@@ -224,7 +228,7 @@ def main(argv: list[str] | None = None) -> None:
         result, rows = cost(episodes=args.episodes)
         (args.out / "cost.json").write_text(json.dumps(result, indent=2) + "\n")
         done = _done(path)  # a model already there keeps its one row
-        _append(path, [r for r in rows if (r["env"], r["n_trajectories"], r["seed"], r["config"]) not in done])
+        _append(path, [r for r in rows if _key(r) not in done])
         print(json.dumps(result))
         return
     done = _done(path)
