@@ -139,7 +139,7 @@ def run_one(env_id: str, n_demos: int, seed: int, overrides: dict[str, Any], epi
         model.contrast, train, val, model.tril.policy, model.feature_map, settings, seed, model.gamma
     )
     raw = LearnedReward(basis, w, model.observation_space, next_state=basis is not model.feature_map)
-    transform = fit_reward_transform(raw, train, model.reward_cap_quantile, model.reward_sign)
+    transform = fit_reward_transform(raw, train, model.reward_cap_quantile, model.reward_sign, model.reward_tail)
     reward = transformed_reward(raw, transform)
     flat = train.flat()
     expert = transition_rewards(reward, flat["observations"], flat["actions"], flat["next_observations"])

@@ -9,7 +9,8 @@ true return. Then every agent's first scoring episode, replayed in the fixed-hor
 summed under every model's reward: if each reward pays the agents that succeed more than those that fail, the
 reward orders them and a failure is the agent's optimisation, not a reward that prefers failing.
 
-One JSON file per call (``--out``). Run:
+``--set`` gives BatchIRL overrides (as ``benchmarks.transfer``'s); the file records them. One JSON file per call
+(``--out``). Run:
 
     python -m benchmarks.transfer_seeds --env CartPole-v1 --agent ppo --model-seeds 0 2 --agent-seeds 2 3 4 5
 """
@@ -31,6 +32,7 @@ from benchmarks.quality import normalised
 from benchmarks.transfer import FULL, irl_path, train_irl
 from benchmarks.transfer_agents import agent_config, score, train_agent
 from benchmarks.transfer_rewards import make_reward, source_config
+from sb3_batchirl.cli.zoo import parse_overrides
 from sb3_batchirl.data.bundled import load_demonstrations
 from sb3_batchirl.envs.fixed_horizon import FIXED_HORIZON_OF
 
@@ -63,10 +65,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--model-seeds", type=int, nargs="+", default=[0, 2])
     parser.add_argument("--agent-seeds", type=int, nargs="+", default=[2, 3, 4, 5])
     parser.add_argument("--cache", default=str(CACHE), help="the transfer benchmark's --out (its models/ cache)")
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY:VALUE", help="BatchIRL overrides")
     parser.add_argument("--out", default=None, help=f"JSON file (default {OUT}/<env>_<agent>.json)")
     args = parser.parse_args(argv)
     th.set_num_threads(1)
-    target, irl = FIXED_HORIZON_OF[args.env], source_config("learned", {})
+    overrides = parse_overrides(args.set)
+    target, irl = FIXED_HORIZON_OF[args.env], source_config("learned", overrides)
     full = load_demonstrations(args.env)
     expert, random = float(full.expert_return), float(full.random_return)  # type: ignore[arg-type]
     rewards, runs = {}, []
@@ -93,7 +97,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 }
             )
             print(f"model {m} agent {s}: score {runs[-1]['score']:.3f}, reward sums {sums}", flush=True)
-    result = {"env": args.env, "target": target, "agent": args.agent, "n_demos": args.n_demos, "runs": runs}
+    result = {
+        "env": args.env,
+        "target": target,
+        "agent": args.agent,
+        "n_demos": args.n_demos,
+        "overrides": overrides,
+        "runs": runs,
+    }
     out = Path(args.out) if args.out else OUT / f"{args.env}_{args.agent}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1) + "\n")

@@ -59,8 +59,8 @@ class LearnedReward:
     at ``high``), but never flat: below the data's least value ``low`` the reward keeps falling, as one over the
     square root of the distance, so far from the data it still points back to them. The data's range keeps
     ``1 - TAIL_SHARE`` of the unit (0.99), so a value learner sees nearly the hard clip's targets. The clip is the
-    default; measured, the soft tail did not make fresh agents more reliable
-    (:mod:`sb3_batchirl.irl.reward_transform`).
+    default (BatchIRL's ``reward_tail``); measured on fixed-horizon CartPole, the soft tail made fresh PPO more
+    reliable and DQN less so (:mod:`sb3_batchirl.irl.reward_transform`).
 
     :param feature_map: ``phi(s, a)``
     :param weights: (d,) reward weights ``w``

@@ -499,6 +499,20 @@ def test_model_files_keep_the_reward_and_old_files_load(mountaincar: BatchIRL, t
         np.testing.assert_array_equal(reward(obs, acts), v1.learned_reward_raw(obs, acts))
 
 
+def test_a_soft_tail_keeps_the_weights_and_survives_a_file(mountaincar: BatchIRL, tmp_path: Any) -> None:
+    demos = load_demonstrations("MountainCar-v0", n_trajectories=4, seed=0)
+    soft = BatchIRL("MlpPolicy", demos, seed=0, device="cpu", reward_tail="soft", **TINY).learn()
+    np.testing.assert_array_equal(soft.weights, mountaincar.weights)  # the tail is the transform's alone
+    assert mountaincar.reward_transform is not None
+    assert soft.reward_transform == {**mountaincar.reward_transform, "tail": "soft"}
+    soft.save(tmp_path / "soft.zip")
+    loaded = BatchIRL.load(tmp_path / "soft.zip", device="cpu")
+    assert loaded.reward_tail == "soft" and loaded.reward_transform == soft.reward_transform
+    flat = demos.flat()
+    steps = flat["observations"], flat["actions"], flat["next_observations"]
+    np.testing.assert_array_equal(loaded.learned_reward(*steps), soft.learned_reward(*steps))
+
+
 def test_a_centred_reward_keeps_the_weights_and_survives_a_file(mountaincar: BatchIRL, tmp_path: Any) -> None:
     demos = load_demonstrations("MountainCar-v0", n_trajectories=4, seed=0)
     centred = BatchIRL("MlpPolicy", demos, seed=0, device="cpu", reward_sign="centred", **TINY).learn()

@@ -117,3 +117,29 @@ def test_a_bad_reward_sign_is_refused_naming_it(bad: Any) -> None:
     saved = {"shift": 0.0, "scale": 1.0, "sign": bad, "low": 0.0, "high": 1.0, "tail": "clip"}
     with pytest.raises(ValueError, match="reward_transform's sign must be one of"):
         parse_reward_transform(saved)
+
+
+@pytest.mark.parametrize("bad", ["Soft", "none", None, 0])
+def test_a_bad_reward_tail_is_refused_naming_it(bad: Any) -> None:
+    demos = _demos(terminated=False)
+    with pytest.raises(ValueError, match="reward_tail must be one of"):
+        BatchIRL("MlpPolicy", demos, reward_tail=bad)
+    with pytest.raises(ValueError, match="reward_tail must be one of"):
+        fit_reward_transform(_raw(), demos, tail=bad)
+
+
+@pytest.mark.parametrize("terminated", [True, False])
+def test_the_tail_changes_only_the_map_below_the_datas_least_value(terminated: bool) -> None:
+    demos, raw = _demos(terminated), _raw()
+    clip = fit_reward_transform(raw, demos)
+    soft = fit_reward_transform(raw, demos, tail="soft")
+    assert clip["tail"] == "clip" and soft == {**clip, "tail": "soft"}
+    probes = np.random.default_rng(2).normal(scale=3.0, size=(2000, 4)).astype(np.float32)
+    values = raw(probes, np.zeros(len(probes), dtype=np.int64)).astype(np.float64)
+    far = probes[values < clip["low"] - 1e-3]
+    assert len(far), "the probe states should lie below the data's range"
+    clipped = transformed_reward(raw, clip)(far, np.zeros(len(far), dtype=np.int64))
+    sloped = transformed_reward(raw, soft)(far, np.zeros(len(far), dtype=np.int64))
+    floor = -1.0 if clip["sign"] == "cost" else 0.0
+    np.testing.assert_allclose(clipped, floor, atol=1e-6)  # flat at the floor
+    assert np.all((sloped > floor) & (sloped < floor + 0.01))  # above it, inside the tail's share

@@ -106,6 +106,9 @@ class BatchIRL(LearnedRewardProperties, IterationSteps, BatchIRLFiles, BaseAlgor
         termination, read as reaching a goal; else a gain), ``"cost"``, ``"gain"``, or ``"centred"`` (mean 0 on the
         demonstrations: for episodes that end by outcomes good and bad, such as discharge and death, where neither
         ending nor going on should pay by itself)
+    :param reward_tail: :attr:`learned_reward` below the demonstrations' least ``w . phi``: ``"clip"`` (flat at
+        it) or ``"soft"`` (a slope that keeps pointing back to the data, :class:`~sb3_batchirl.rewards.LearnedReward`;
+        measured in :mod:`sb3_batchirl.irl.reward_transform`)
     :param estimator: ``"dsfn"`` (the paper) or ``"lstd_mu"`` (the LSTD-mu baseline in the same loop)
     :param features: ``"tril"`` (the paper) or ``"handmade"`` (the paper's baseline features for the env)
     :param solver_steps: gradient steps of the offline Double DQN per iteration (warm-started across iterations)
@@ -145,6 +148,7 @@ class BatchIRL(LearnedRewardProperties, IterationSteps, BatchIRLFiles, BaseAlgor
         contrast_kwargs: dict[str, Any] | None = None,
         reward_cap_quantile: float = REWARD_CAP_QUANTILE,
         reward_sign: str = "auto",
+        reward_tail: str = "clip",
         estimator: str = "dsfn",
         features: str = "tril",
         solver_steps: int = 3000,
@@ -162,8 +166,9 @@ class BatchIRL(LearnedRewardProperties, IterationSteps, BatchIRLFiles, BaseAlgor
         _check_choices_and_tolerances(policy, weight_method, estimator, features, epsilon, delta, accuracy_change_tol)
         self.contrast = ctr.check_contrast_choice(weight_method, contrast, contrast_kwargs)
         self.contrast_kwargs = dict(contrast_kwargs or {})
-        check_reward_settings(reward_cap_quantile, reward_sign)
+        check_reward_settings(reward_cap_quantile, reward_sign, reward_tail)
         self.reward_cap_quantile, self.reward_sign = float(reward_cap_quantile), reward_sign
+        self.reward_tail = reward_tail
         if not 0.0 < validation_fraction < 1.0 or not 0.0 <= gamma < 1.0 or n_iterations < 1 or solver_steps < 1:
             raise ValueError("need 0 < validation_fraction < 1, 0 <= gamma < 1, n_iterations >= 1, solver_steps >= 1")
         super().__init__(
@@ -413,5 +418,5 @@ class BatchIRL(LearnedRewardProperties, IterationSteps, BatchIRLFiles, BaseAlgor
         self.policy.set_training_mode(False)
         assert self.run_state.train is not None  # set by _run
         self.reward_transform = fit_reward_transform(
-            self.learned_reward_raw, self.run_state.train, self.reward_cap_quantile, self.reward_sign
+            self.learned_reward_raw, self.run_state.train, self.reward_cap_quantile, self.reward_sign, self.reward_tail
         )

@@ -58,6 +58,7 @@ class BatchIRLFiles(OfflineLearnMixin):
             "contrast_kwargs",
             "reward_cap_quantile",
             "reward_sign",
+            "reward_tail",
             "estimator",
             "features",
             "solver_steps",

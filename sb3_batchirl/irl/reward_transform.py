@@ -16,11 +16,9 @@ information the data hold, so it is taken from them:
   0.9 quantile), while DQN, which climbs a flat top less reliably, lost one seed of three. A **cost** keeps its
   largest value: its best states are the goals the demonstrations end in, and a flat top short of them is a
   plateau to wait on (DQN on fixed-horizon MountainCar, seed 0: 0.00 with the 0.9 cap, 0.75 without). A soft
-  tail below the data's least value (``tail="soft"``, :class:`~sb3_batchirl.rewards.LearnedReward`), which keeps
-  sloping back to the data, is there to choose: measured before the gain's cap on fixed-horizon CartPole (100
-  demonstrations, 3 seeds), fresh PPO scored 0.13, 1.00, 0.98 on it against 1.00, 1.00, 0.04 with the clip (DQN
-  1.00 on every seed with both), and DQN on fixed-horizon MountainCar (seed 0) scored 0.17 on it against about
-  0.76 with the clip;
+  tail below the data's least value (BatchIRL's ``reward_tail="soft"``, :class:`~sb3_batchirl.rewards.LearnedReward`),
+  which keeps sloping back to the data, is there to choose: on fixed-horizon CartPole (100 demonstrations) fresh PPO
+  succeeded in 7 runs of 7 on it against 5 of 7 with the clip, and DQN in 4 of 6 against 6 of 6 (the design notes);
 * **scale**: divide by the reward's range on the demonstrations, so that it spans exactly one unit there, [0, 1]
   or [-1, 0] after the sign rule: the size of the classic tasks' own per-step rewards, which agents' default
   hyperparameters are tuned to (a std-scaled reward sat some 10 units above 0 on CartPole, in Q-values of 1000);
@@ -52,6 +50,7 @@ __all__ = [
     "check_cap_quantile",
     "check_reward_settings",
     "check_reward_sign",
+    "check_reward_tail",
     "demonstrations_end_by_termination",
     "fit_reward_transform",
     "goal_states",
@@ -76,7 +75,11 @@ def goal_states(demos: DemonstrationBuffer) -> np.ndarray:
 
 
 def fit_reward_transform(
-    raw: LearnedReward, demos: DemonstrationBuffer, cap_quantile: float = REWARD_CAP_QUANTILE, sign: str = "auto"
+    raw: LearnedReward,
+    demos: DemonstrationBuffer,
+    cap_quantile: float = REWARD_CAP_QUANTILE,
+    sign: str = "auto",
+    tail: str = "clip",
 ) -> dict[str, Any]:
     """``{"shift", "scale", "sign", "low", "high", "tail", "cap_quantile"}`` for ``raw`` (the untransformed
     ``w . phi``) from the demonstrations' steps (their next states, for a reward that scores them) and the goal
@@ -87,14 +90,16 @@ def fit_reward_transform(
     :param cap_quantile: a gain's upper clip ``high``, as a quantile of its values on the data (1.0: the largest);
         a cost's and a centred reward's ``high`` is always the largest value
     :param sign: one of :data:`REWARD_SIGNS`; ``"auto"`` is the sign rule
+    :param tail: one of :data:`~sb3_batchirl.rewards.TAILS`, the map below ``low``
     :return: JSON-able transform: ``sign`` is ``"cost"`` (<= 0), ``"gain"`` (>= 0) or ``"centred"`` (mean 0 on
         the data), ``low`` the raw reward's least value on the data and ``high`` its cap, ``shift`` and ``scale``
-        the clipped tail's linear map (``scale`` is also the soft tail's unit), ``tail`` ``"clip"``
+        the clipped tail's linear map (``scale`` is also the soft tail's unit), ``tail``
         (:class:`~sb3_batchirl.rewards.LearnedReward` gives both formulas), ``cap_quantile`` the quantile ``high``
         is (1.0 but for a gain)
     """
     check_cap_quantile(cap_quantile)
     check_reward_sign(sign)
+    check_reward_tail(tail)
     flat = demos.flat()
     obs, actions, landed = flat["observations"], flat["actions"], flat["next_observations"]
     # A chunk at a time: one pass would hold phi(s, a) of every transition (1.8 GB in float32 on 7e6); 64-aligned
@@ -117,7 +122,7 @@ def fit_reward_transform(
         "sign": sign,
         "low": low,
         "high": high,
-        "tail": "clip",
+        "tail": tail,
         "cap_quantile": quantile,
     }
 
@@ -134,10 +139,18 @@ def check_reward_sign(value: Any, name: str = "reward_sign") -> None:
         raise ValueError(f"{name} must be one of {REWARD_SIGNS} ('auto': the sign rule), got {value!r}")
 
 
-def check_reward_settings(cap_quantile: Any, sign: Any) -> None:
-    """Refuse BatchIRL's ``reward_cap_quantile`` or ``reward_sign``, naming the one that is wrong."""
+def check_reward_tail(value: Any, name: str = "reward_tail") -> None:
+    """Refuse a tail outside :data:`~sb3_batchirl.rewards.TAILS`, naming ``name``."""
+    if not isinstance(value, str) or value not in TAILS:
+        raise ValueError(f"{name} must be one of {TAILS} ('clip': flat below the data's range), got {value!r}")
+
+
+def check_reward_settings(cap_quantile: Any, sign: Any, tail: Any = "clip") -> None:
+    """Refuse BatchIRL's ``reward_cap_quantile``, ``reward_sign`` or ``reward_tail``, naming the one that is
+    wrong."""
     check_cap_quantile(cap_quantile, "reward_cap_quantile")
     check_reward_sign(sign)
+    check_reward_tail(tail)
 
 
 def _soft_shift(transform: dict[str, Any]) -> float:
