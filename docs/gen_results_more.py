@@ -327,8 +327,14 @@ def transfer_fixed_horizon(g: ModuleType) -> Blocks:
     return {
         "bar": bar,
         "table": g._md_table("transfer_fixed_horizon/table.md"),
+        "tail": g._md_table("transfer_reward_tail/table.md"),
         "figure": g._figure("transfer_fixed_horizon/transfer.png", "fixed-horizon transfer"),
-        "files": g._files("transfer_fixed_horizon/summary.json", "transfer_fixed_horizon/runs.csv"),
+        "files": g._files(
+            "transfer_fixed_horizon/summary.json",
+            "transfer_fixed_horizon/runs.csv",
+            "transfer_reward_tail/summary.json",
+            "transfer_reward_tail/runs.csv",
+        ),
         "versions": g._versions(None),
     }
 
