@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+import zipfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -209,6 +210,28 @@ def test_kill_minus_nine_mid_iteration_then_resume(
     saved = read_checkpoint(path)
     assert (saved.stage, saved.iterations_done, saved.finished) == ("iteration", 1, False)
     assert_same_run(make(demos).learn(resume_from=path), reference)
+
+
+def test_a_checkpoint_from_before_reward_tail_resumes_at_the_clip(
+    demos: DemonstrationBuffer, reference: BatchIRL, tmp_path: Path
+) -> None:
+    path = tmp_path / "run.zip"
+    with pytest.MonkeyPatch.context() as patch:
+        crash_on_call(patch, DSFN, "evaluate", 1)
+        with pytest.raises(SimulatedKillError):
+            make(demos, checkpoint_path=path).learn()
+    with zipfile.ZipFile(path) as archive:
+        members = {name: archive.read(name) for name in archive.namelist()}
+    header = json.loads(members["header.json"])
+    assert header["config"].pop("reward_tail") == "clip"  # as an earlier version wrote it
+    members["header.json"] = json.dumps(header).encode()
+    older = tmp_path / "older.zip"
+    with zipfile.ZipFile(older, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+        for name, data in members.items():
+            archive.writestr(name, data)
+    with pytest.raises(CheckpointMismatchError, match="reward_tail"):
+        make(demos, reward_tail="soft").learn(resume_from=older)
+    assert_same_run(make(demos).learn(resume_from=older), reference)
 
 
 def test_resume_refuses_other_data_config_budget_and_files(demos: DemonstrationBuffer, tmp_path: Path) -> None:
