@@ -499,29 +499,30 @@ def test_model_files_keep_the_reward_and_old_files_load(mountaincar: BatchIRL, t
         np.testing.assert_array_equal(reward(obs, acts), v1.learned_reward_raw(obs, acts))
 
 
-def test_a_soft_tail_keeps_the_weights_and_survives_a_file(mountaincar: BatchIRL, tmp_path: Any) -> None:
+def _transform_variant_round_trip(
+    mountaincar: BatchIRL, tmp_path: Any, setting: str, value: str
+) -> tuple[BatchIRL, tuple[np.ndarray, ...]]:
+    """A model that differs from ``mountaincar`` in one reward-transform setting: same weights, and the setting, the
+    transform and the reward survive a file. Returns the model and the demonstrations' steps."""
     demos = load_demonstrations("MountainCar-v0", n_trajectories=4, seed=0)
-    soft = BatchIRL("MlpPolicy", demos, seed=0, device="cpu", reward_tail="soft", **TINY).learn()
-    np.testing.assert_array_equal(soft.weights, mountaincar.weights)  # the tail is the transform's alone
-    assert mountaincar.reward_transform is not None
-    assert soft.reward_transform == {**mountaincar.reward_transform, "tail": "soft"}
-    soft.save(tmp_path / "soft.zip")
-    loaded = BatchIRL.load(tmp_path / "soft.zip", device="cpu")
-    assert loaded.reward_tail == "soft" and loaded.reward_transform == soft.reward_transform
+    model = BatchIRL("MlpPolicy", demos, seed=0, device="cpu", **{setting: value}, **TINY).learn()
+    np.testing.assert_array_equal(model.weights, mountaincar.weights)  # the setting is the transform's alone
+    model.save(tmp_path / f"{value}.zip")
+    loaded = BatchIRL.load(tmp_path / f"{value}.zip", device="cpu")
+    assert getattr(loaded, setting) == value and loaded.reward_transform == model.reward_transform
     flat = demos.flat()
     steps = flat["observations"], flat["actions"], flat["next_observations"]
-    np.testing.assert_array_equal(loaded.learned_reward(*steps), soft.learned_reward(*steps))
+    np.testing.assert_array_equal(loaded.learned_reward(*steps), model.learned_reward(*steps))
+    return model, steps
+
+
+def test_a_soft_tail_keeps_the_weights_and_survives_a_file(mountaincar: BatchIRL, tmp_path: Any) -> None:
+    soft, _ = _transform_variant_round_trip(mountaincar, tmp_path, "reward_tail", "soft")
+    assert mountaincar.reward_transform is not None
+    assert soft.reward_transform == {**mountaincar.reward_transform, "tail": "soft"}
 
 
 def test_a_centred_reward_keeps_the_weights_and_survives_a_file(mountaincar: BatchIRL, tmp_path: Any) -> None:
-    demos = load_demonstrations("MountainCar-v0", n_trajectories=4, seed=0)
-    centred = BatchIRL("MlpPolicy", demos, seed=0, device="cpu", reward_sign="centred", **TINY).learn()
-    np.testing.assert_array_equal(centred.weights, mountaincar.weights)  # the sign is the transform's alone
+    centred, steps = _transform_variant_round_trip(mountaincar, tmp_path, "reward_sign", "centred")
     assert centred.reward_transform is not None and centred.reward_transform["sign"] == "centred"
-    centred.save(tmp_path / "centred.zip")
-    loaded = BatchIRL.load(tmp_path / "centred.zip", device="cpu")
-    assert loaded.reward_sign == "centred" and loaded.reward_transform == centred.reward_transform
-    flat = demos.flat()
-    steps = flat["observations"], flat["actions"], flat["next_observations"]
-    np.testing.assert_array_equal(loaded.learned_reward(*steps), centred.learned_reward(*steps))
     assert mountaincar.learned_reward(*steps).max() <= 1e-6 < centred.learned_reward(*steps).max()

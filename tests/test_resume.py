@@ -9,7 +9,6 @@ import signal
 import subprocess
 import sys
 import time
-import zipfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -27,6 +26,7 @@ from sb3_batchirl.offline_dqn.losses import DoubleDQNLoss
 from sb3_batchirl.offline_dqn.offline_dqn import OfflineDDQN
 from sb3_batchirl.tril.policies import TRILNetwork
 from sb3_batchirl.tril.tril import TRIL
+from tests.test_model_files import model_header, rewrite_zip
 
 TINY: dict[str, Any] = {
     "n_iterations": 2,
@@ -220,15 +220,10 @@ def test_a_checkpoint_from_before_reward_tail_resumes_at_the_clip(
         crash_on_call(patch, DSFN, "evaluate", 1)
         with pytest.raises(SimulatedKillError):
             make(demos, checkpoint_path=path).learn()
-    with zipfile.ZipFile(path) as archive:
-        members = {name: archive.read(name) for name in archive.namelist()}
-    header = json.loads(members["header.json"])
+    header = model_header(path)
     assert header["config"].pop("reward_tail") == "clip"  # as an earlier version wrote it
-    members["header.json"] = json.dumps(header).encode()
     older = tmp_path / "older.zip"
-    with zipfile.ZipFile(older, "w", compression=zipfile.ZIP_DEFLATED) as archive:
-        for name, data in members.items():
-            archive.writestr(name, data)
+    rewrite_zip(path, older, {"header.json": json.dumps(header).encode()})
     with pytest.raises(CheckpointMismatchError, match="reward_tail"):
         make(demos, reward_tail="soft").learn(resume_from=older)
     assert_same_run(make(demos).learn(resume_from=older), reference)
