@@ -131,6 +131,14 @@ class Job:
         )
 
 
+def _model_version(source: str) -> dict[str, int]:
+    """A BatchIRL source's model-file version, part of its runs' identity: a new version may score the same
+    weights differently (its reward transform), so a run made under an older one is not reused."""
+    from sb3_batchirl.irl.batch_irl import BATCHIRL_FILE_VERSION
+
+    return {"batchirl_file_version": BATCHIRL_FILE_VERSION} if source in BATCHIRL_SOURCES else {}
+
+
 def _agent_jobs(env_id: str, target: str, agent: str, st: dict[str, Any]) -> list[Job]:
     cfg, jobs = agent_config(agent, target, st["timesteps_scale"]), []
     base = {"agent": cfg, "episodes": st["episodes"]}
@@ -141,7 +149,7 @@ def _agent_jobs(env_id: str, target: str, agent: str, st: dict[str, Any]) -> lis
         if source == "copied":
             continue
         key = "irl" if source in BATCHIRL_SOURCES else "reward"
-        config = {**base, key: source_config(source, st["overrides"])}
+        config = {**base, key: source_config(source, st["overrides"]), **_model_version(source)}
         modes = ["-"] if source == "sign" else st["reward_modes" if source == "learned" else "baseline_modes"]
         jobs += [
             Job(env_id, target, n, s, agent, source, m, config)
@@ -154,7 +162,7 @@ def _agent_jobs(env_id: str, target: str, agent: str, st: dict[str, Any]) -> lis
 
 def build_jobs(st: dict[str, Any]) -> list[Job]:
     """Every run of the settings ``st`` (:func:`settings_from`): per target, per agent, per reward source."""
-    jobs = []
+    jobs, version = [], _model_version("learned")
     irl = source_config("learned", st["overrides"])
     for env_id in st["envs"]:
         for target in [target_env(env_id, t) for t in st["targets"]]:
@@ -162,7 +170,7 @@ def build_jobs(st: dict[str, Any]) -> list[Job]:
                 jobs += _agent_jobs(env_id, target, agent, st)
             if "copied" in st["rewards"]:
                 jobs += [
-                    Job(env_id, target, n, s, p, "copied", "-", {"irl": irl, "episodes": st["episodes"]})
+                    Job(env_id, target, n, s, p, "copied", "-", {"irl": irl, "episodes": st["episodes"], **version})
                     for n in st["n_demos"]
                     for s in st["seeds"]
                     for p in ("tril", "batchirl")

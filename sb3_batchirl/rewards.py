@@ -44,23 +44,23 @@ def transition_rewards(
 
 
 TAILS = ("clip", "soft")
-#: The share of the reward's unit that the soft tail takes below the data's range.
-TAIL_SHARE = 0.01
+#: The share of the reward's unit that the soft tail takes below the data's range (a transform's ``tail_share``).
+TAIL_SHARE = 0.25
+#: The share of a saved soft tail that names none (BatchIRL files before version 6).
+LEGACY_TAIL_SHARE = 0.01
 
 
 class LearnedReward:
     """``R(s, a) = (clip(w . phi(s, a), low, high) - shift) / scale`` with a fixed feature map (the IRL output),
-    or with ``tail="soft"``, for ``u = (min(w . phi, high) - low) / scale``::
+    or with ``tail="soft"``, for ``u = (min(w . phi, high) - low) / scale`` and ``t = tail_share``::
 
-        R = TAIL_SHARE + (1 - TAIL_SHARE) u - shift        where u >= 0 (the data's range: linear)
-        R = TAIL_SHARE / (1 + sqrt(-u)) - shift            below it
+        R = t + (1 - t) u - shift        where u >= 0 (the data's range: linear)
+        R = t / (1 + sqrt(-u)) - shift   below it
 
     The soft tail is continuous and bounded like the clipped map (in ``(-shift, 1 - shift]``, never above its value
     at ``high``), but never flat: below the data's least value ``low`` the reward keeps falling, as one over the
     square root of the distance, so far from the data it still points back to them. The data's range keeps
-    ``1 - TAIL_SHARE`` of the unit (0.99), so a value learner sees nearly the hard clip's targets. The clip is the
-    default (BatchIRL's ``reward_tail``); measured on fixed-horizon CartPole, the soft tail made fresh PPO more
-    reliable and DQN less so (:mod:`sb3_batchirl.irl.reward_transform`).
+    ``1 - t`` of the unit (BatchIRL's ``reward_tail``, measured in :mod:`sb3_batchirl.irl.reward_transform`).
 
     :param feature_map: ``phi(s, a)``
     :param weights: (d,) reward weights ``w``
@@ -76,6 +76,7 @@ class LearnedReward:
         reward of the step it is taken in, not one step later; this is how BatchIRL's discriminator reward is
         defined (it is fitted to the states actions lead to)
     :param tail: ``"clip"`` or ``"soft"``, the two formulas above
+    :param tail_share: the soft tail's ``t``, in (0, 1)
     """
 
     def __init__(
@@ -89,6 +90,7 @@ class LearnedReward:
         clip: tuple[float, float] | None = None,
         next_state: bool = False,
         tail: str = "clip",
+        tail_share: float = TAIL_SHARE,
     ) -> None:
         w = np.asarray(weights, dtype=np.float64)
         if w.shape != (feature_map.dim,) or not np.all(np.isfinite(w)):
@@ -99,7 +101,13 @@ class LearnedReward:
             raise ValueError(f"clip must be finite (low, high) with low <= high, got {clip!r}")
         if tail not in TAILS or (tail == "soft" and clip is None):
             raise ValueError(f"tail must be one of {TAILS} (and 'soft' needs clip=(low, high)), got {tail!r}")
-        self.tail = tail
+        if (
+            isinstance(tail_share, bool)
+            or not isinstance(tail_share, int | float | np.number)
+            or not 0.0 < tail_share < 1.0
+        ):
+            raise ValueError(f"tail_share must be a number in (0, 1), got {tail_share!r}")
+        self.tail, self.tail_share = tail, float(tail_share)
         self.shift, self.scale = float(shift), float(scale)
         self.clip = None if clip is None else (float(clip[0]), float(clip[1]))
         self.feature_map = feature_map
@@ -162,8 +170,9 @@ class LearnedReward:
         if self.tail == "soft":
             assert self.clip is not None  # checked at construction
             u = (np.minimum(values, self.clip[1]) - self.clip[0]) / self.scale
-            inside = TAIL_SHARE + (1.0 - TAIL_SHARE) * u
-            below = TAIL_SHARE / (1.0 + np.sqrt(np.maximum(-u, 0.0)))
+            t = self.tail_share
+            inside = t + (1.0 - t) * u
+            below = t / (1.0 + np.sqrt(np.maximum(-u, 0.0)))
             return (np.where(u >= 0, inside, below) - self.shift).astype(np.float32)
         if self.clip is not None:
             values = np.clip(values, *self.clip)

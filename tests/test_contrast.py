@@ -461,7 +461,9 @@ def test_model_files_keep_the_reward_and_old_files_load(mountaincar: BatchIRL, t
     with pytest.raises(ValueError, match="no reward_features tensors"):
         BatchIRL.load(lost, device="cpu")
     # Before version 4 the reward scored the state itself, under the hard clip (no "tail" in the transform).
-    old_transform = {k: v for k, v in header["reward_transform"].items() if k not in ("tail", "cap_quantile")}
+    old_transform = {
+        k: v for k, v in header["reward_transform"].items() if k not in ("tail", "cap_quantile", "tail_share")
+    }
     v3_header = {**header, "batchirl_version": 3, "reward_transform": old_transform}
     v3_path = tmp_path / "v3.zip"
     with zipfile.ZipFile(v3_path, "w") as archive:

@@ -14,7 +14,7 @@ from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.features import StateActionFeatures
 from sb3_batchirl.irl.batch_irl import BatchIRL
 from sb3_batchirl.irl.reward_transform import fit_reward_transform, parse_reward_transform, transformed_reward
-from sb3_batchirl.rewards import LearnedReward, transition_rewards
+from sb3_batchirl.rewards import LEGACY_TAIL_SHARE, TAIL_SHARE, LearnedReward, transition_rewards
 
 
 def _raw() -> LearnedReward:
@@ -142,4 +142,25 @@ def test_the_tail_changes_only_the_map_below_the_datas_least_value(terminated: b
     sloped = transformed_reward(raw, soft)(far, np.zeros(len(far), dtype=np.int64))
     floor = -1.0 if clip["sign"] == "cost" else 0.0
     np.testing.assert_allclose(clipped, floor, atol=1e-6)  # flat at the floor
-    assert np.all((sloped > floor) & (sloped < floor + 0.01))  # above it, inside the tail's share
+    assert np.all((sloped > floor) & (sloped < floor + TAIL_SHARE))  # above it, inside the tail's share
+
+
+@pytest.mark.parametrize("terminated", [True, False])
+def test_the_soft_tails_share_is_saved_and_an_older_file_keeps_its_own(terminated: bool) -> None:
+    demos, raw = _demos(terminated), _raw()
+    soft = fit_reward_transform(raw, demos, tail="soft")
+    assert soft["tail_share"] == TAIL_SHARE and parse_reward_transform(soft) == soft
+    older = {k: v for k, v in soft.items() if k != "tail_share"}  # a file from before version 6
+    flat = demos.flat()
+    steps = flat["observations"], flat["actions"], flat["next_observations"]
+    values = _values(raw, demos).astype(np.float64)
+    u = (np.minimum(values, soft["high"]) - soft["low"]) / soft["scale"]
+    top = 1.0 if soft["sign"] == "cost" else 0.0
+    for transform, share in ((soft, TAIL_SHARE), (older, LEGACY_TAIL_SHARE)):
+        paid = transformed_reward(raw, parse_reward_transform(transform))(*steps)  # type: ignore[arg-type]
+        np.testing.assert_allclose(paid, share + (1 - share) * u - top, atol=1e-5)  # the data's range: linear
+    for bad in (0.0, 1.0, -0.5, float("nan"), "0.25", True):
+        with pytest.raises(ValueError, match="tail_share in"):
+            parse_reward_transform({**soft, "tail_share": bad})
+        with pytest.raises(ValueError, match="tail_share must be a number in"):
+            LearnedReward(raw.feature_map, raw.weights, raw.observation_space, clip=(0.0, 1.0), tail_share=bad)

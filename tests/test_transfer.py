@@ -171,6 +171,18 @@ def test_a_row_in_the_csv_is_skipped(tmp_path) -> None:
     assert len(results.pending_jobs(jobs(scale=0.02), rows)) == len(grid)
 
 
+def test_a_run_on_an_older_model_file_version_is_not_reused(monkeypatch) -> None:
+    """A BatchIRL source's runs carry the model-file version (a new one may score the same weights differently);
+    the true reward's do not."""
+    from sb3_batchirl.irl import batch_irl
+
+    before = {j.key: j for j in jobs()}
+    monkeypatch.setattr(batch_irl, "BATCHIRL_FILE_VERSION", batch_irl.BATCHIRL_FILE_VERSION + 1)
+    after = {j.key for j in jobs()}
+    kept = {j.condition for key, j in before.items() if key in after}
+    assert kept == {"true"} and all(j.config["batchirl_file_version"] for j in before.values() if j.condition != "true")
+
+
 @pytest.mark.slow
 def test_quick_run_end_to_end_and_resume(tmp_path, capsys) -> None:
     out = tmp_path / "quick"

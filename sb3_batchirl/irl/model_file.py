@@ -30,8 +30,8 @@ __all__ = ["BATCHIRL_FILE_VERSION", "model_file_header", "model_file_tensors", "
 # Format versions. 2: contrast settings, reward_transform, pi_0 as a candidate (best_iteration may be 0); 3: the
 # discriminator's own reward basis (reward_features) and the transform's clip bounds; 4: a reward on that basis scores
 # the next state, and the transform names its tail ("soft"); 5: a gain's upper clip is a quantile of the data's
-# values (the transform's cap_quantile)
-BATCHIRL_FILE_VERSION = 5
+# values (the transform's cap_quantile); 6: the transform holds its soft tail's share (tail_share)
+BATCHIRL_FILE_VERSION = 6
 
 
 def model_file_header(

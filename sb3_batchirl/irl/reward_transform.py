@@ -43,7 +43,7 @@ import numpy as np
 from sb3_batchirl.common.chunks import even_slices
 from sb3_batchirl.common.policies import CHUNK_ROWS
 from sb3_batchirl.data.buffer import DemonstrationBuffer
-from sb3_batchirl.rewards import TAIL_SHARE, TAILS, LearnedReward, transition_rewards
+from sb3_batchirl.rewards import LEGACY_TAIL_SHARE, TAIL_SHARE, TAILS, LearnedReward, transition_rewards
 
 __all__ = [
     "REWARD_CAP_QUANTILE",
@@ -82,9 +82,9 @@ def fit_reward_transform(
     sign: str = "auto",
     tail: str = "clip",
 ) -> dict[str, Any]:
-    """``{"shift", "scale", "sign", "low", "high", "tail", "cap_quantile"}`` for ``raw`` (the untransformed
-    ``w . phi``) from the demonstrations' steps (their next states, for a reward that scores them) and the goal
-    states they end in.
+    """``{"shift", "scale", "sign", "low", "high", "tail", "tail_share", "cap_quantile"}`` for ``raw`` (the
+    untransformed ``w . phi``) from the demonstrations' steps (their next states, for a reward that scores them)
+    and the goal states they end in.
 
     :param raw: the reward with ``shift=0, scale=1``
     :param demos: the demonstrations (BatchIRL's training split)
@@ -94,9 +94,9 @@ def fit_reward_transform(
     :param tail: one of :data:`~sb3_batchirl.rewards.TAILS`, the map below ``low``
     :return: JSON-able transform: ``sign`` is ``"cost"`` (<= 0), ``"gain"`` (>= 0) or ``"centred"`` (mean 0 on
         the data), ``low`` the raw reward's least value on the data and ``high`` its cap, ``shift`` and ``scale``
-        the clipped tail's linear map (``scale`` is also the soft tail's unit), ``tail``
-        (:class:`~sb3_batchirl.rewards.LearnedReward` gives both formulas), ``cap_quantile`` the quantile ``high``
-        is (1.0 but for a gain)
+        the clipped tail's linear map (``scale`` is also the soft tail's unit), ``tail`` and the soft tail's share
+        ``tail_share`` (:data:`~sb3_batchirl.rewards.TAIL_SHARE`; :class:`~sb3_batchirl.rewards.LearnedReward`
+        gives both formulas), ``cap_quantile`` the quantile ``high`` is (1.0 but for a gain)
     """
     check_cap_quantile(cap_quantile)
     check_reward_sign(sign)
@@ -124,6 +124,7 @@ def fit_reward_transform(
         "low": low,
         "high": high,
         "tail": tail,
+        "tail_share": TAIL_SHARE,
         "cap_quantile": quantile,
     }
 
@@ -154,18 +155,24 @@ def check_reward_settings(cap_quantile: Any, sign: Any, tail: Any = "clip") -> N
     check_reward_tail(tail)
 
 
+def _tail_share(transform: dict[str, Any]) -> float:
+    """The soft tail's share of a transform; one that names none is from before the share was saved."""
+    return float(transform.get("tail_share", LEGACY_TAIL_SHARE))
+
+
 def _soft_shift(transform: dict[str, Any]) -> float:
     """The soft tail's offset: the mapped reward's top (a cost), bottom (a gain) or mean on the data (centred)."""
     if transform["sign"] != "centred":
         return 1.0 if transform["sign"] == "cost" else 0.0
     mean_u = (float(transform["shift"]) - float(transform["low"])) / float(transform["scale"])
-    return TAIL_SHARE + (1.0 - TAIL_SHARE) * mean_u
+    share = _tail_share(transform)
+    return share + (1.0 - share) * mean_u
 
 
 def transformed_reward(raw: LearnedReward, transform: dict[str, Any]) -> LearnedReward:
     """``raw`` (the untransformed ``w . phi``) under a transform of :func:`fit_reward_transform` or a file: its
-    ``tail`` (``"clip"`` when it names none, as before file version 4); a file from before the clip (version 2)
-    is neither clipped nor bounded."""
+    ``tail`` (``"clip"`` when it names none, as before file version 4) and its share (0.01 when it names none, as
+    before version 6); a file from before the clip (version 2) is neither clipped nor bounded."""
     clip = None if transform.get("low") is None else (float(transform["low"]), float(transform["high"]))
     tail = transform.get("tail", "clip")
     shift = _soft_shift(transform) if tail == "soft" else transform["shift"]
@@ -179,6 +186,7 @@ def transformed_reward(raw: LearnedReward, transform: dict[str, Any]) -> Learned
         clip,
         raw.next_state,
         tail,
+        _tail_share(transform),
     )
 
 
@@ -191,16 +199,18 @@ def parse_reward_transform(value: Any) -> dict[str, Any] | None:
     if value is None:
         return None
     keys, bounds = {"shift", "scale", "sign"}, {"low", "high"}
-    layouts = (keys, keys | bounds, keys | bounds | {"tail"}, keys | bounds | {"tail", "cap_quantile"})
+    tails = keys | bounds | {"tail"}
+    layouts = (keys, keys | bounds, tails, tails | {"cap_quantile"}, tails | {"cap_quantile", "tail_share"})
     ok = isinstance(value, dict) and set(value) in layouts
-    names = [k for k in ("shift", "scale", "low", "high") if ok and k in value]
+    names = [k for k in ("shift", "scale", "low", "high", "tail_share") if ok and k in value]
     numbers = ok and all(
         isinstance(value[k], int | float) and not isinstance(value[k], bool) and np.isfinite(value[k]) for k in names
     )
-    if not (numbers and value["scale"] > 0 and value.get("low", 0.0) <= value.get("high", 0.0)):
+    share_ok = numbers and 0.0 < value.get("tail_share", 0.5) < 1.0
+    if not (share_ok and value["scale"] > 0 and value.get("low", 0.0) <= value.get("high", 0.0)):
         raise ValueError(
-            f"reward_transform must hold a finite shift, a scale > 0, a sign and optional finite low <= high, "
-            f"got {value!r}"
+            f"reward_transform must hold a finite shift, a scale > 0, a sign, optional finite low <= high and a "
+            f"tail_share in (0, 1), got {value!r}"
         )
     if value["sign"] not in REWARD_SIGNS[1:]:
         raise ValueError(f"reward_transform's sign must be one of {REWARD_SIGNS[1:]}, got {value['sign']!r}")
