@@ -17,9 +17,10 @@ information the data hold, so it is taken from them:
   largest value: its best states are the goals the demonstrations end in, and a flat top short of them is a
   plateau to wait on (DQN on fixed-horizon MountainCar, seed 0: 0.00 with the 0.9 cap, 0.75 without). A soft
   tail below the data's least value (BatchIRL's ``reward_tail="soft"``, :class:`~sb3_batchirl.rewards.LearnedReward`),
-  which keeps sloping back to the data, is there to choose: on fixed-horizon CartPole (100 demonstrations) fresh PPO
-  succeeded in 7 runs of 7 on it against 5 of 7 with the clip, and DQN in 4 of 6 against 6 of 6; on MountainCar PPO
-  rose from 0.768 to 0.808 and DQN fell from 0.982 to 0.915 (the design notes);
+  which keeps sloping back to the data in the lowest quarter of the unit, is there to choose: at a fixed horizon (100
+  demonstrations) fresh PPO succeeded on CartPole in 6 runs of 7 on it against 5 of 7 with the clip, DQN in 6 of 6
+  as with the clip, and PPO on the long pole scored 0.761 (0.633); on MountainCar PPO rose from 0.768 to 0.797 and DQN
+  fell from 0.982 to 0.708 (the design notes);
 * **scale**: divide by the reward's range on the demonstrations, so that it spans exactly one unit there, [0, 1]
   or [-1, 0] after the sign rule: the size of the classic tasks' own per-step rewards, which agents' default
   hyperparameters are tuned to (a std-scaled reward sat some 10 units above 0 on CartPole, in Q-values of 1000);
