@@ -207,7 +207,7 @@ def parse_reward_transform(value: Any) -> dict[str, Any] | None:
     numbers = ok and all(
         isinstance(value[k], int | float) and not isinstance(value[k], bool) and np.isfinite(value[k]) for k in names
     )
-    share_ok = numbers and 0.0 < value.get("tail_share", 0.5) < 1.0
+    share_ok = numbers and 0.0 < _tail_share(value) < 1.0
     if not (share_ok and value["scale"] > 0 and value.get("low", 0.0) <= value.get("high", 0.0)):
         raise ValueError(
             f"reward_transform must hold a finite shift, a scale > 0, a sign, optional finite low <= high and a "
