@@ -24,7 +24,8 @@ and reports, for ``model.learned_reward``'s transform of that reward:
 
 ``ICU-Sepsis-vaso`` and ``ICU-Sepsis-joint`` draw the clinician cohort of ``benchmarks.sepsis_reward`` (5 or 25
 actions); they have no simulator side (``benchmarks.sepsis_reward`` ranks the clinicians exactly). Rows go to
-``OUT/runs.jsonl`` as each run finishes (a rerun skips the runs there), the report to ``OUT/summary.json`` and
+``OUT/runs.jsonl`` as each run finishes (a rerun skips the runs there: the same task, data size, seed, overrides and
+reward tail, whether an override or the default chose it), the report to ``OUT/summary.json`` and
 ``OUT/table.md``.
 
     python -m benchmarks.contrast_diagnostics --envs CartPole-v1 MountainCar-v0 Acrobot-v1 --n-demos 10 100 --seeds 0 1
@@ -46,6 +47,7 @@ import torch as th
 
 from benchmarks.methods import versions
 from benchmarks.reward_ranking import POLICIES, simulator_steps
+from benchmarks.transfer_rewards import default_reward_tail
 from sb3_batchirl import BatchIRL, LearnedReward
 from sb3_batchirl.cli.zoo import parse_overrides
 from sb3_batchirl.data.buffer import DemonstrationBuffer
@@ -149,6 +151,7 @@ def run_one(env_id: str, n_demos: int, seed: int, overrides: dict[str, Any], epi
         "n_demos": n_demos,
         "seed": seed,
         "overrides": overrides,
+        "reward_tail": model.reward_tail,
         "basis": "phi" if basis is model.feature_map else "quadratic",
         "sign": transform["sign"],
         "model_expert": float(np.mean(expert)),
@@ -170,8 +173,25 @@ def run_one(env_id: str, n_demos: int, seed: int, overrides: dict[str, Any], epi
     return row
 
 
-def _key(row: dict[str, Any]) -> tuple[str, int, int, str]:
-    return row["env"], row["n_demos"], row["seed"], json.dumps(row["overrides"], sort_keys=True)
+def row_tail(row: dict[str, Any]) -> str:
+    """The reward's tail: recorded, or for an older row its override or the clip, the default it was made under."""
+    return str(row.get("reward_tail") or row["overrides"].get("reward_tail", "clip"))
+
+
+def without_tail(overrides: dict[str, Any]) -> dict[str, Any]:
+    """The overrides but the tail (:func:`row_tail` reads it)."""
+    return {k: v for k, v in overrides.items() if k != "reward_tail"}
+
+
+def _key(row: dict[str, Any]) -> tuple[str, int, int, str, str]:
+    """A run's identity: the tail is part of it whether an override or the default chose it."""
+    return (
+        row["env"],
+        row["n_demos"],
+        row["seed"],
+        json.dumps(without_tail(row["overrides"]), sort_keys=True),
+        row_tail(row),
+    )
 
 
 def read_rows(path: Path) -> list[dict[str, Any]]:
@@ -179,7 +199,7 @@ def read_rows(path: Path) -> list[dict[str, Any]]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
 
 
-def _done(path: Path) -> set[tuple[str, int, int, str]]:
+def _done(path: Path) -> set[tuple[str, int, int, str, str]]:
     return {_key(r) for r in read_rows(path)}
 
 
@@ -190,19 +210,23 @@ def _fmt(value: Any) -> str:
 def markdown_table(rows: list[dict[str, Any]]) -> str:
     """One line per run: the reward per step on the model side and the simulator side, and the terminations."""
     head = (
-        "| env | demos | seed | basis / sign | model: expert / pi0:0.25 / pi0:0.5 / random (AUC vs random) | ordered "
-        "| simulator: expert / 30% random / random | ordered | fixed horizon: expert / 30% random / random | ordered "
+        "| env | demos | seed | basis / sign / tail "
+        "| model: expert / pi0:0.25 / pi0:0.5 / random (AUC vs random) | ordered "
+        "| simulator: expert / 30% random / random | ordered "
+        "| fixed horizon: expert / 30% random / random | ordered "
         "| ends early, model: expert / random | held-out terminal: model / true |"
     )
     lines = [head, "|---|---:|---:|---|---|---|---|---|---|---|---|---|"]
-    for r in sorted(rows, key=lambda r: (r["env"], r["n_demos"], r["seed"], json.dumps(r["overrides"]))):
+    order = sorted(rows, key=lambda r: (r["env"], r["n_demos"], r["seed"], json.dumps(without_tail(r["overrides"]))))
+    default = default_reward_tail()
+    for r in sorted(order, key=lambda r: row_tail(r) != default):  # stable: the default tail's rows first
         model = " / ".join(_fmt(r.get(f"model_{p}")) for p in ("expert", *MODEL_ORDER))
         sides = [" / ".join(_fmt(r.get(f"{s}_{p}")) for p in POLICIES) if f"{s}_expert" in r else "-" for s in SIDES]
         ordered = [("yes" if r.get(f"{s}_ordered") else "no") if f"{s}_expert" in r else "-" for s in SIDES]
         t = r["terminations"]
-        over = f" {json.dumps(r['overrides'])}" if r["overrides"] else ""
+        over = f" {json.dumps(without_tail(r['overrides']))}" if without_tail(r["overrides"]) else ""
         lines.append(
-            f"| {r['env']}{over} | {r['n_demos']} | {r['seed']} | {r['basis']} / {r['sign']} "
+            f"| {r['env']}{over} | {r['n_demos']} | {r['seed']} | {r['basis']} / {r['sign']} / {row_tail(r)} "
             f"| {model} ({_fmt(r.get('auc_random'))}) | {'yes' if r['model_ordered'] else 'no'} "
             f"| {sides[0]} | {ordered[0]} | {sides[1]} | {ordered[1]} | {_fmt(t['expert'])} / {_fmt(t.get('random'))} "
             f"| {_fmt(t['held_out_predicted'])} / {_fmt(t['held_out_true'])} |"
@@ -211,9 +235,14 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
 
 
 def report(out: Path, settings: dict[str, Any]) -> None:
-    """``summary.json`` (every row, the settings, the versions) and ``table.md`` from ``runs.jsonl``."""
-    rows = read_rows(out / "runs.jsonl")
-    summary = {"settings": settings, "versions": versions(), "rows": rows}
+    """``summary.json`` (every row with its reward tail, the settings, the versions) and ``table.md`` from
+    ``runs.jsonl``."""
+    rows = [{**r, "reward_tail": row_tail(r)} for r in read_rows(out / "runs.jsonl")]
+    summary = {
+        "settings": {**settings, "default_reward_tail": default_reward_tail()},
+        "versions": versions(),
+        "rows": rows,
+    }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     (out / "table.md").write_text(markdown_table(rows))
 
@@ -229,13 +258,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--report-only", action="store_true")
     args = parser.parse_args(argv)
     overrides = parse_overrides(args.set)
+    tail = overrides.get("reward_tail", default_reward_tail())
     args.out.mkdir(parents=True, exist_ok=True)
     if not args.report_only:
         done = _done(args.out / "runs.jsonl")
         for seed in args.seeds:
             for env_id in args.envs:
                 for n in args.n_demos:
-                    if (env_id, n, seed, json.dumps(overrides, sort_keys=True)) in done:
+                    if (env_id, n, seed, json.dumps(without_tail(overrides), sort_keys=True), tail) in done:
                         continue
                     row = run_one(env_id, n, seed, overrides, args.episodes)
                     with (args.out / "runs.jsonl").open("a") as log:

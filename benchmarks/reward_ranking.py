@@ -110,7 +110,8 @@ def default_reward_of(model: BatchIRL) -> LearnedReward:
     )
     # BatchIRL's rule (reward_scores_next_state): a basis of the discriminator's own scores next states
     raw = LearnedReward(basis, w, model.observation_space, next_state=basis is not model.feature_map)
-    return transformed_reward(raw, fit_reward_transform(raw, train))
+    transform = fit_reward_transform(raw, train, model.reward_cap_quantile, model.reward_sign, model.reward_tail)
+    return transformed_reward(raw, transform)
 
 
 def _row(

@@ -125,7 +125,7 @@ def run(control: str, source: str, seed: int, st: dict[str, Any]) -> dict[str, A
     label = f"{source}:{st['label']}" if st["label"] and irl is not None else source
     row: dict[str, Any] = {"control": control, "source": label, "mode": mode, "seed": seed}
     if irl is not None:
-        row["overrides"] = st["overrides"]
+        row["overrides"], row["reward_tail"] = st["overrides"], irl.reward_tail
     row["train_seconds"] = time.perf_counter() - began
     table = reward_table(reward, "state_action" if source == "sign" else mode, buffer, model, control, drop)
     best, _ = plan.optimal_policy(model, table, gamma, control)
@@ -174,6 +174,11 @@ def _above(a: float, b: float) -> bool:
     return a - b > 1e-9 * max(1.0, abs(b))  # a constant reward ties up to rounding: that is no ranking
 
 
+def reward_tail(row: dict[str, Any]) -> str:
+    """A BatchIRL row's reward tail (recorded; the clip for rows made before it was, under that default), else "-"."""
+    return str(row.get("reward_tail", "clip")) if "overrides" in row else "-"
+
+
 def markdown_table(rows: Sequence[dict[str, Any]], refs: dict[str, Any]) -> str:
     """One line per (control, source): survival of the R-optimal and copied policies, and the expected R ranking."""
     lines = [
@@ -181,9 +186,9 @@ def markdown_table(rows: Sequence[dict[str, Any]], refs: dict[str, Any]) -> str:
         f"optimal {PUBLISHED['optimal']}; exact here: clinicians {refs['clinicians']['survival']:.3f} "
         f"({refs['clinicians']['expected_steps']:.1f} steps). Optimal: planning on P(survive next), gamma 0.9999.",
         "",
-        "| control | reward | mode | seeds | R-optimal survival | its steps | BatchIRL policy | TRIL pi_0 | BC | "
-        "random / optimal (exact) | R clinicians / random / R-optimal (per step) | clinicians > random |",
-        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| control | reward | mode | tail | seeds | R-optimal survival | its steps | BatchIRL policy | TRIL pi_0 "
+        "| BC | random / optimal (exact) | R clinicians / random / R-optimal (per step) | clinicians > random |",
+        "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for control, source, mode in sorted({(r["control"], r["source"], r["mode"]) for r in rows}):
         group = [r for r in rows if (r["control"], r["source"], r["mode"]) == (control, source, mode)]
@@ -196,7 +201,8 @@ def markdown_table(rows: Sequence[dict[str, Any]], refs: dict[str, Any]) -> str:
             _cell([r["optimal_expected_steps"] for r in group], 1),
         )
         lines.append(
-            f"| {control} ({N_ACTIONS[control]}) | {source} | {mode} | {len(group)} | {survival} | {steps} "
+            f"| {control} ({N_ACTIONS[control]}) | {source} | {mode} | {reward_tail(group[0])} | {len(group)} "
+            f"| {survival} | {steps} "
             f"| {copied[0]} | {copied[1]} | {_cell(list(ref['bc_survival'].values()))} "
             f"| {ref['random']['survival']:.3f} / {ref['optimal']['survival']:.3f} | {per_step} "
             f"| {ranked}/{len(group)} |"
@@ -251,7 +257,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.report_only:  # every run in OUT/runs.jsonl, the last of each (control, source, mode, seed)
         lines = (out / "runs.jsonl").read_text().splitlines() if (out / "runs.jsonl").is_file() else []
         latest = {(r["control"], r["source"], r["mode"], r["seed"]): r for r in map(json.loads, lines)}
-        rows = list(latest.values())
+        rows = [{**r, "reward_tail": reward_tail(r)} if "overrides" in r else r for r in latest.values()]
         st.update(controls=sorted({r["control"] for r in rows}), seeds=sorted({r["seed"] for r in rows}))
     else:
         with (out / "runs.jsonl").open("a") as log:  # each run as it finishes: a killed benchmark keeps its rows

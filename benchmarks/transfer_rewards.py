@@ -43,6 +43,9 @@ SOURCES: dict[str, str] = {
 }
 BATCHIRL_SOURCES = ("learned", "paper_loop", "lstd_mu")  # trained once per (task, |D_e|, seed) and cached
 _OWN_KEYS = (*METHOD_NAMES, *SOURCES)  # override prefixes that reach one source only
+_NEW_REWARD_KEYS = ("weight_method", "contrast", "contrast_kwargs", "reward_tail")
+#: The tail of the paper's loop and LSTD-mu: the clip, with which their rows were measured.
+PAPER_TAIL: dict[str, Any] = {"reward_tail": "clip"}
 
 
 class TableReward(Protocol):
@@ -232,15 +235,16 @@ def source_config(source: str, overrides: dict[str, Any]) -> dict[str, Any]:
     if source not in SOURCES:
         raise ValueError(f"unknown reward source {source!r}; choose from {sorted(SOURCES)}")
     shared = {k: v for k, v in overrides.items() if k not in _OWN_KEYS}
-    if source == "learned":
-        return shared
-    # The paper's loop and its LSTD-mu baseline keep the paper's weight step: the new reward's settings do not apply.
-    paper = {k: v for k, v in shared.items() if k not in ("weight_method", "contrast", "contrast_kwargs")}
+    if source == "learned":  # the tail always named, so that a change of its default is a change of identity
+        return {"reward_tail": default_reward_tail(), **shared}
+    # The paper's loop and its LSTD-mu baseline keep the paper's weight step and the clip: the new reward's settings
+    # do not apply (a source's own prefix may still set them, e.g. paper_loop.reward_tail).
+    paper = {k: v for k, v in shared.items() if k not in _NEW_REWARD_KEYS}
     if source == "paper_loop":
-        return deep_merge(paper, {**overrides.get("paper_loop", {}), **paper_loop_overrides()})
+        return deep_merge(paper, {**PAPER_TAIL, **overrides.get("paper_loop", {}), **paper_loop_overrides()})
     if source == "lstd_mu":
         config = method_config(source, {**paper, source: overrides.get(source, {})}, "handmade")
-        return {**config["batchirl_kwargs"], **paper_loop_overrides()}
+        return {**PAPER_TAIL, **config["batchirl_kwargs"], **paper_loop_overrides()}
     if source == "scirl":
         config = method_config(source, {**shared, source: overrides.get(source, {})}, "handmade")
         return {k: config[k] for k in ("scirl_kwargs", "validation_fraction", "gamma")}
@@ -250,6 +254,13 @@ def source_config(source: str, overrides: dict[str, Any]) -> dict[str, Any]:
     if source == "red":
         return {"red_kwargs": dict(overrides.get("red", {}))}
     return {}
+
+
+def default_reward_tail() -> str:
+    """BatchIRL's default ``reward_tail``."""
+    from sb3_batchirl.irl.batch_irl import BatchIRL
+
+    return str(inspect.signature(BatchIRL.__init__).parameters["reward_tail"].default)
 
 
 def _fraction(shared: dict[str, Any]) -> float:

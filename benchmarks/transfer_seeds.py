@@ -103,6 +103,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "agent": args.agent,
         "n_demos": args.n_demos,
         "overrides": overrides,
+        "reward_tail": irl["reward_tail"],
         "runs": runs,
     }
     out = Path(args.out) if args.out else OUT / f"{args.env}_{args.agent}.json"

@@ -60,7 +60,7 @@ class LearnedReward:
     The soft tail is continuous and bounded like the clipped map (in ``(-shift, 1 - shift]``, never above its value
     at ``high``), but never flat: below the data's least value ``low`` the reward keeps falling, as one over the
     square root of the distance, so far from the data it still points back to them. The data's range keeps
-    ``1 - t`` of the unit. BatchIRL's ``reward_tail`` chooses between the two (the clip by default); both are
+    ``1 - t`` of the unit. BatchIRL's ``reward_tail`` chooses between the two (the soft tail by default); both are
     measured in :mod:`sb3_batchirl.irl.reward_transform`.
 
     :param feature_map: ``phi(s, a)``

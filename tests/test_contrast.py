@@ -371,20 +371,21 @@ def test_learned_reward_is_standardised_with_the_datas_sign(mountaincar: BatchIR
     reward = mountaincar.learned_reward(*steps).astype(np.float64)
     raw = mountaincar.learned_reward_raw(*steps).astype(np.float64)
     # MountainCar's demonstrations end at the goal: a cost, <= 0 on every demonstration step and goal state (the
-    # best of them at 0), scaled by the range of the steps and goals together (spanning [-1, 0]).
+    # best of them at 0), scaled by the range of the steps and goals together (the clip spans [-1, 0] there; the
+    # default soft tail keeps the lowest quarter of the unit for below that range).
     goals = flat["next_observations"][mountaincar.run_state.train.traj_ends - 1]
     goal_raw = mountaincar.learned_reward_raw.all_actions(goals).reshape(-1).astype(np.float64)
     everything = np.concatenate([raw, goal_raw])
-    assert mountaincar.reward_transform["sign"] == "cost" and mountaincar.reward_transform["tail"] == "clip"
+    assert mountaincar.reward_transform["sign"] == "cost" and mountaincar.reward_transform["tail"] == "soft"
     best = max(reward.max(), mountaincar.learned_reward.all_actions(goals).max())
     assert best == pytest.approx(0.0, abs=1e-5) and reward.max() <= 1e-6
     span = everything.max() - everything.min()
-    np.testing.assert_allclose(reward, (raw - everything.max()) / span, rtol=1e-4, atol=1e-4)
-    assert reward.min() >= -1.0 - 1e-5
-    # The soft tail, when chosen, agrees with the clip on the data's range up to its 1% share.
-    soft = transformed_reward(mountaincar.learned_reward_raw, {**mountaincar.reward_transform, "tail": "soft"})
     u = (raw - everything.min()) / span
-    np.testing.assert_allclose(soft(*steps), TAIL_SHARE + (1 - TAIL_SHARE) * u - 1.0, atol=1e-4)
+    np.testing.assert_allclose(reward, TAIL_SHARE + (1 - TAIL_SHARE) * u - 1.0, atol=1e-4)
+    assert reward.min() >= TAIL_SHARE - 1.0 - 1e-5
+    # The clip, when chosen, is the same line over the whole unit.
+    clip = transformed_reward(mountaincar.learned_reward_raw, {**mountaincar.reward_transform, "tail": "clip"})
+    np.testing.assert_allclose(clip(*steps), (raw - everything.max()) / span, rtol=1e-4, atol=1e-4)
     assert {r.name for r in mountaincar.contrast_rollouts} == set(ctr.DEFAULT_CONTRAST)
 
 
@@ -394,18 +395,19 @@ def test_the_reward_keeps_to_the_datas_range_off_the_data(mountaincar: BatchIRL)
     far = np.array([[-1.2, 0.07], [0.6, -0.07], [-0.5, 0.0]], dtype=np.float32) * np.array([[1.0, 1.0]])
     far = np.concatenate([far, far * 3.0]).astype(np.float32)  # outside the observation space too
     acts = np.zeros(len(far), dtype=np.int64)
-    lowest = (transform["low"] - transform["shift"]) / transform["scale"]
-    reward = mountaincar.learned_reward(far, acts)
+    clip = {**transform, "tail": "clip"}
+    lowest = (transform["low"] - clip["shift"]) / transform["scale"]
+    reward = transformed_reward(mountaincar.learned_reward_raw, clip)(far, acts)
     assert reward.max() <= 1e-6 and reward.min() >= lowest - 1e-5  # a cost: never above 0, never below the worst
     raw = mountaincar.learned_reward_raw(far, acts).astype(np.float64)
     np.testing.assert_allclose(
         reward,
-        (np.clip(raw, transform["low"], transform["high"]) - transform["shift"]) / transform["scale"],
+        (np.clip(raw, transform["low"], transform["high"]) - clip["shift"]) / transform["scale"],
         rtol=1e-5,
         atol=1e-5,
     )
-    # The soft tail (opt-in) keeps telling far states apart where the clip is flat.
-    reward = transformed_reward(mountaincar.learned_reward_raw, {**transform, "tail": "soft"})(far, acts)
+    # The default soft tail keeps telling far states apart where the clip is flat, and stays in the unit.
+    reward = mountaincar.learned_reward(far, acts)
     assert reward.max() <= 1e-6 and reward.min() > -1.0
     # Farther from the data is worse, but never flat: the reward still tells two far states apart.
     order = np.argsort(raw)
@@ -464,13 +466,15 @@ def test_model_files_keep_the_reward_and_old_files_load(mountaincar: BatchIRL, t
     old_transform = {
         k: v for k, v in header["reward_transform"].items() if k not in ("tail", "cap_quantile", "tail_share")
     }
-    v3_header = {**header, "batchirl_version": 3, "reward_transform": old_transform}
+    old_settings = {k: v for k, v in header["hyperparameters"].items() if k != "reward_tail"}
+    v3_header = {**header, "batchirl_version": 3, "reward_transform": old_transform, "hyperparameters": old_settings}
     v3_path = tmp_path / "v3.zip"
     with zipfile.ZipFile(v3_path, "w") as archive:
         for name, data in {**members, "header.json": json.dumps(v3_header).encode()}.items():
             archive.writestr(name, data)
     v3 = BatchIRL.load(v3_path, device="cpu")
     assert not v3.reward_scores_next_state
+    assert mountaincar.reward_tail == "soft" and v3.reward_tail == "clip"  # the tail such a file was made with
     t = old_transform
     clipped = (np.clip(loaded.learned_reward_raw(obs, acts), t["low"], t["high"]) - t["shift"]) / t["scale"]
     np.testing.assert_allclose(v3.learned_reward(obs, acts, landed), clipped, rtol=1e-5, atol=1e-6)
@@ -518,10 +522,10 @@ def _transform_variant_round_trip(
     return model, steps
 
 
-def test_a_soft_tail_keeps_the_weights_and_survives_a_file(mountaincar: BatchIRL, tmp_path: Any) -> None:
-    soft, _ = _transform_variant_round_trip(mountaincar, tmp_path, "reward_tail", "soft")
-    assert mountaincar.reward_transform is not None
-    assert soft.reward_transform == {**mountaincar.reward_transform, "tail": "soft"}
+def test_the_clip_keeps_the_weights_and_survives_a_file(mountaincar: BatchIRL, tmp_path: Any) -> None:
+    clip, _ = _transform_variant_round_trip(mountaincar, tmp_path, "reward_tail", "clip")
+    assert mountaincar.reward_transform is not None and mountaincar.reward_transform["tail"] == "soft"
+    assert clip.reward_transform == {**mountaincar.reward_transform, "tail": "clip"}
 
 
 def test_a_centred_reward_keeps_the_weights_and_survives_a_file(mountaincar: BatchIRL, tmp_path: Any) -> None:

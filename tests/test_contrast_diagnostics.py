@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from gymnasium import spaces
 
-from benchmarks.contrast_diagnostics import auc, markdown_table, terminations
+from benchmarks.contrast_diagnostics import _key, auc, markdown_table, row_tail, terminations
 from sb3_batchirl.data import DemonstrationBuffer
 from sb3_batchirl.irl import contrast as ctr
 
@@ -66,6 +66,29 @@ def test_the_table_has_one_line_per_run() -> None:
     }
     lines = markdown_table([row, {**row, "seed": 1, "sim_expert": -0.5, "sim_expert_eps0.3": -0.6}]).splitlines()
     assert len(lines) == 4 and "-0.500 / -0.600 / -0.700 / -0.800 (0.900)" in lines[2]
+
+
+def test_a_runs_identity_holds_its_tail_however_it_was_chosen() -> None:
+    base = {"env": "Acrobot-v1", "n_demos": 10, "seed": 0}
+    older_default = {**base, "overrides": {}}  # made before rows recorded the tail, under the clip default
+    chosen = {**base, "overrides": {"reward_tail": "soft"}}  # the soft tail by --set, before rows recorded it
+    recorded = {**base, "overrides": {}, "reward_tail": "soft"}  # the soft tail as the default, recorded
+    assert (row_tail(older_default), row_tail(chosen), row_tail(recorded)) == ("clip", "soft", "soft")
+    assert _key(chosen) == _key(recorded) == ("Acrobot-v1", 10, 0, "{}", "soft") != _key(older_default)
+    other = {**base, "overrides": {"contrast_kwargs": {"initial_share": 0.0}}}
+    assert _key(other)[3:] == ('{"contrast_kwargs": {"initial_share": 0.0}}', "clip")
+    assert "quadratic / cost / soft" in markdown_table([{**row_fields(), **recorded}]).splitlines()[2]
+
+
+def row_fields() -> dict[str, object]:
+    """The fields of a table line other than the run's identity."""
+    return {
+        "basis": "quadratic",
+        "sign": "cost",
+        "model_expert": -0.5,
+        "model_ordered": True,
+        "terminations": {"expert": 0.1, "random": 0.05, "held_out_predicted": 0.01, "held_out_true": 0.02},
+    }
 
 
 def test_fixed_horizon_episodes_follow_the_original_then_run_to_the_limit() -> None:

@@ -219,14 +219,16 @@ def test_a_checkpoint_from_before_reward_tail_resumes_at_the_clip(
     with pytest.MonkeyPatch.context() as patch:
         crash_on_call(patch, DSFN, "evaluate", 1)
         with pytest.raises(SimulatedKillError):
-            make(demos, checkpoint_path=path).learn()
+            make(demos, checkpoint_path=path, reward_tail="clip").learn()  # the only tail there was
     header = model_header(path)
-    assert header["config"].pop("reward_tail") == "clip"  # as an earlier version wrote it
+    assert header["config"].pop("reward_tail") == "clip"  # as an earlier version wrote it: no reward_tail
     older = tmp_path / "older.zip"
     rewrite_zip(path, older, {"header.json": json.dumps(header).encode()})
     with pytest.raises(CheckpointMismatchError, match="reward_tail"):
-        make(demos, reward_tail="soft").learn(resume_from=older)
-    assert_same_run(make(demos).learn(resume_from=older), reference)
+        make(demos).learn(resume_from=older)  # today's default is the soft tail: not the run that wrote it
+    resumed = make(demos, reward_tail="clip").learn(resume_from=older)
+    assert_same_run(resumed, reference)  # the tail is the reward transform's alone: the same run otherwise
+    assert resumed.reward_transform is not None and resumed.reward_transform["tail"] == "clip"
 
 
 def test_resume_refuses_other_data_config_budget_and_files(demos: DemonstrationBuffer, tmp_path: Path) -> None:

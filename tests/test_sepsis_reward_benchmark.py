@@ -51,7 +51,7 @@ def test_quick_run_end_to_end(tmp_path) -> None:
     sign = [r for r in record["runs"] if r["source"] == "sign"]
     assert all(r["mode"] == "-" and r["R_per_step_clinicians"] == pytest.approx(-1.0) for r in sign)
     table = (out / "table.md").read_text()
-    assert "| vaso (5) | sign | - | 1 |" in table and "0/1 |" in table  # a constant ranks nothing
+    assert "| vaso (5) | sign | - | - | 1 |" in table and "0/1 |" in table  # a constant ranks nothing (no tail)
     (out / "table.md").unlink()
     sepsis_reward.main(["--quick", "--report-only", "--out", str(out)])  # runs nothing, tabulates every run
     assert (out / "table.md").read_text() == table

@@ -287,17 +287,25 @@ def test_jobs_of_every_reward_source() -> None:
 def test_source_configs() -> None:
     overrides = {"gamma": 0.9, "tril_kwargs": {"max_steps": 10}, "bc": {"batch_size": 8}, "scirl": {"l2": 1.0}}
     cfg = transfer_rewards.source_config
-    assert cfg("learned", overrides) == {"gamma": 0.9, "tril_kwargs": {"max_steps": 10}}
+    # The learned reward's tail is named even at the default, so a change of default changes the runs' identity
+    assert cfg("learned", overrides) == {"gamma": 0.9, "tril_kwargs": {"max_steps": 10}, "reward_tail": "soft"}
+    assert cfg("learned", {"reward_tail": "clip"}) == {"reward_tail": "clip"}
     bc = cfg("bc", overrides)
     assert bc["tril_kwargs"] == {"max_steps": 10, "batch_size": 8, "transition_weight": 0.0}
     assert bc["validation_fraction"] == 0.3
     lstd = cfg("lstd_mu", overrides)
     assert lstd["estimator"] == "lstd_mu" and lstd["features"] == "handmade" and lstd["gamma"] == 0.9
     assert cfg("scirl", overrides) == {"scirl_kwargs": {"l2": 1.0}, "validation_fraction": 0.3, "gamma": 0.9}
-    paper = cfg("paper_loop", {**overrides, "weight_method": "discriminator", "contrast_kwargs": {"horizon": 3}})
-    assert paper == {**cfg("learned", overrides), **transfer_rewards.paper_loop_overrides()}
-    # The paper's weight step, whatever BatchIRL's default: the contrast-free loop must build
+    new = {"weight_method": "discriminator", "contrast_kwargs": {"horizon": 3}, "reward_tail": "soft"}
+    paper = cfg("paper_loop", {**overrides, **new})
+    expected = {**cfg("learned", overrides), **transfer_rewards.paper_loop_overrides(), "reward_tail": "clip"}
+    assert paper == expected
+    # The paper's weight step and the clip, whatever BatchIRL's defaults: the contrast-free loop must build
     assert paper["weight_method"] == "max_margin" and paper["contrast"] is None
+    assert (
+        lstd["reward_tail"] == "clip"
+        and cfg("paper_loop", {"paper_loop": {"reward_tail": "soft"}})["reward_tail"] == "soft"
+    )
     BatchIRL("MlpPolicy", load_demonstrations("CartPole-v1").subsample(3, seed=0), **paper)
     with pytest.raises(ValueError, match="unknown reward source"):
         cfg("gail", overrides)

@@ -27,7 +27,7 @@ default:
   contrast_kwargs: {}          # horizon 10, n_starts 1000, n_members 5, disagreement_quantile 0.99, ...
   reward_cap_quantile: 0.9     # a gain reward's upper clip: this quantile of w.phi on the data (1.0: largest)
   reward_sign: auto            # `auto` (cost if the data end by termination, else gain), cost, gain, centred
-  reward_tail: clip            # below the data's least w.phi: `clip` (flat) or `soft` (a slope back to the data)
+  reward_tail: soft            # below the data's least w.phi: `soft` (a slope back to the data) or `clip` (flat)
   estimator: dsfn              # off-policy mu: `dsfn` (the paper) or `lstd_mu` (baseline)
   features: tril               # phi: `tril` (learned, the paper) or `handmade` (baseline)
   solver_steps: 3000           # offline Double DQN gradient steps per IRL iteration

@@ -106,9 +106,10 @@ class BatchIRL(LearnedRewardProperties, IterationSteps, BatchIRLFiles, BaseAlgor
         termination, read as reaching a goal; else a gain), ``"cost"``, ``"gain"``, or ``"centred"`` (mean 0 on the
         demonstrations: for episodes that end by outcomes good and bad, such as discharge and death, where neither
         ending nor going on should pay by itself)
-    :param reward_tail: :attr:`learned_reward` below the demonstrations' least ``w . phi``: ``"clip"`` (flat at
-        it) or ``"soft"`` (a slope that keeps pointing back to the data, in the lowest quarter of the unit,
-        :class:`~sb3_batchirl.rewards.LearnedReward`; measured in :mod:`sb3_batchirl.irl.reward_transform`)
+    :param reward_tail: :attr:`learned_reward` below the demonstrations' least ``w . phi``: ``"soft"`` (a slope
+        that keeps pointing back to the data, in the lowest quarter of the unit,
+        :class:`~sb3_batchirl.rewards.LearnedReward`) or ``"clip"`` (flat at it); measured in
+        :mod:`sb3_batchirl.irl.reward_transform`
     :param estimator: ``"dsfn"`` (the paper) or ``"lstd_mu"`` (the LSTD-mu baseline in the same loop)
     :param features: ``"tril"`` (the paper) or ``"handmade"`` (the paper's baseline features for the env)
     :param solver_steps: gradient steps of the offline Double DQN per iteration (warm-started across iterations)
@@ -148,7 +149,7 @@ class BatchIRL(LearnedRewardProperties, IterationSteps, BatchIRLFiles, BaseAlgor
         contrast_kwargs: dict[str, Any] | None = None,
         reward_cap_quantile: float = REWARD_CAP_QUANTILE,
         reward_sign: str = "auto",
-        reward_tail: str = "clip",
+        reward_tail: str = "soft",
         estimator: str = "dsfn",
         features: str = "tril",
         solver_steps: int = 3000,

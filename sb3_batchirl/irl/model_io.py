@@ -90,6 +90,8 @@ class BatchIRLFiles(OfflineLearnMixin):
                 )
             if "contrast" not in header["hyperparameters"]:  # v1 files were trained by the paper's loop
                 self.contrast, self.contrast_kwargs = None, {}
+            if "reward_tail" not in header["hyperparameters"]:  # files before v4 knew only the clip
+                self.reward_tail = "clip"
             super()._restore_state(header, tensors, path)
             restore_model_file(self, header, tensors, str(path))
             self._file_version = version
