@@ -188,7 +188,7 @@ def markdown_table(rows: Sequence[dict[str, Any]], refs: dict[str, Any]) -> str:
         "",
         "| control | reward | mode | tail | seeds | R-optimal survival | its steps | BatchIRL policy | TRIL pi_0 "
         "| BC | random / optimal (exact) | R clinicians / random / R-optimal (per step) | clinicians > random |",
-        "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for control, source, mode in sorted({(r["control"], r["source"], r["mode"]) for r in rows}):
         group = [r for r in rows if (r["control"], r["source"], r["mode"]) == (control, source, mode)]

@@ -234,7 +234,8 @@ def sepsis_reward(g: ModuleType) -> Blocks:
 
     def name(r: dict[str, Any]) -> str:
         over = r.get("overrides") or {}
-        return f"`{r['source']}` ({json.dumps(over)})" if over else f"`{r['source']}` (the defaults)"
+        tail = f", the {r['reward_tail']} tail"
+        return f"`{r['source']}` ({json.dumps(over)}{tail})" if over else f"`{r['source']}` (the defaults{tail})"
 
     def line(c: str, rows: list[dict[str, Any]]) -> str:
         rows = sorted(rows, key=lambda r: r["seed"])
@@ -348,12 +349,24 @@ def contrast_diagnostics(g: ModuleType) -> Blocks:
     """The default reward on the model's contrast roll-outs, on simulator roll-outs, and the model's terminations."""
     d = g._load("contrast_diagnostics/summary.json")
     facts = []
-    groups = {(r["env"], json.dumps(r["overrides"], sort_keys=True)) for r in d["rows"]}
-    for env, over in sorted(groups, key=lambda g: (g[0], g[1] != "{}", g[1])):  # the defaults first
-        rows = [r for r in d["rows"] if (r["env"], json.dumps(r["overrides"], sort_keys=True)) == (env, over)]
+
+    def group(r: dict[str, Any]) -> tuple[str, str, str]:
+        others = {k: v for k, v in r["overrides"].items() if k != "reward_tail"}  # the tail is its own field
+        return r["env"], json.dumps(others, sort_keys=True), r["reward_tail"]
+
+    default_tail = d["settings"]["default_reward_tail"]
+    for env, over, tail in sorted(
+        {group(r) for r in d["rows"]}, key=lambda k: (k[0], k[1] != "{}", k[2] != default_tail, k)
+    ):
+        rows = [r for r in d["rows"] if group(r) == (env, over, tail)]
         seeds = ", ".join(sorted({f"{r['n_demos']}/{r['seed']}" for r in rows}))
+        what = (
+            "the defaults"
+            if over == "{}" and tail == default_tail
+            else ", ".join([f"`{over}`"] * (over != "{}") + [f"the {tail} tail"] * (tail != default_tail))
+        )
         line = (
-            f"- {env}, {'the defaults' if over == '{}' else f'`{over}`'}, {len(rows)} model(s) (demonstrations/seed "
+            f"- {env}, {what}, {len(rows)} model(s) (demonstrations/seed "
             f"{seeds}): ordered on the model's roll-outs in {sum(r['model_ordered'] for r in rows)}"
         )
         if "sim_expert" in rows[0]:
