@@ -22,8 +22,9 @@ and ``shaped``. ``--reward-modes`` applies to ``learned``, ``--baseline-modes`` 
 
 One CSV row per run is appended to ``OUT/runs.csv`` as it finishes; rows already there are skipped, so a killed
 benchmark resumes. A run's identity holds its source's settings, the learned reward's tail always among them
-(``reward_tail``, whether ``--set`` or BatchIRL's default chose it), and the model-file version. Then ``OUT/table.md`` (fixed-horizon targets first, original tasks second), ``OUT/summary.json``
-and ``OUT/transfer.png`` are written.
+(``reward_tail``, whether ``--set`` or BatchIRL's default chose it), and the model-file version. Then
+``OUT/table.md`` (fixed-horizon targets first, original tasks second), ``OUT/summary.json`` and ``OUT/transfer.png``
+are written.
 
     python -m benchmarks.transfer --envs CartPole-v1 MountainCar-v0 Acrobot-v1 --n-demos 10 100 \\
         --seeds 0 1 2 --agents dqn ppo --reward-modes state_action state_only+normalised \\
