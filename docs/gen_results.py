@@ -267,6 +267,20 @@ def _transfer_cell(summary: list[dict[str, Any]], target: str, condition: str, a
     return "not run"
 
 
+def _default_in_original_tasks() -> str:
+    """Per task and agent: the default ``learned_reward`` (100 demonstrations, as users get it) against the true
+    reward, in the original tasks."""
+    summary = _load("transfer_original/summary.json")["summary"]
+    lines = []
+    for t in ("CartPole-v1", "MountainCar-v0", "Acrobot-v1"):
+        for agent in ("ppo", "dqn"):
+            got = {s["condition"]: s for s in summary if s["target"] == t and s["agent"] == agent}
+            if "learned" in got and "true" in got:
+                learned, true = got["learned"]["score"], got["true"]["score"]
+                lines.append(f"- {t}, {agent.upper()}: learned {learned:.3f}, true reward {true:.3f}.")
+    return "\n".join(lines)
+
+
 def transfer() -> Blocks:
     """Fresh agents trained on the learned reward, on the original tasks and on changed dynamics."""
     summary = _load("transfer/summary_all.json")["summary"]
@@ -320,11 +334,18 @@ def transfer() -> Blocks:
         "table": _table(header, rows),
         "bar": "\n".join(bar),
         "ranking": ranking,
+        "default": _default_in_original_tasks(),
+        "default_table": _md_table("transfer_original/table.md"),
         "figure": _figure("transfer/transfer_all.png", "reward transfer on every task"),
         "modes": _md_table("transfer/table_modes_cartpole.md"),
         "modes_figure": _figure("transfer/transfer_modes_cartpole.png", "reward modes on CartPole-v1"),
         "all": _md_table("transfer/table_all.md"),
-        "files": _files("transfer/summary_all.json", "transfer/runs.csv"),
+        "files": _files(
+            "transfer/summary_all.json",
+            "transfer/runs.csv",
+            "transfer_original/summary.json",
+            "transfer_original/runs.csv",
+        ),
         "versions": _versions(None),
     }
 
