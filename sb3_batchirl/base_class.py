@@ -202,6 +202,9 @@ class OfflineLearnMixin(BaseAlgorithm):
 
     #: Constructor keyword for the data; ``load`` passes its ``buffer`` argument there.
     data_argument: ClassVar[str] = "buffer"
+    #: Constructor settings added after files were first written, with the value every earlier file was made with:
+    #: ``load`` gives a file that lacks one that value, not today's default (the caller's overrides still win).
+    settings_before_saved: ClassVar[dict[str, Any]] = {}
     _env_stub: VecEnv | None = None
 
     # ----- learning without an env -------------------------------------------------------------
@@ -341,7 +344,7 @@ class OfflineLearnMixin(BaseAlgorithm):
         if isinstance(policy, str) and policy not in cls.policy_aliases:
             raise ModelFileError(f"{path}: policy {policy!r} is not built in; pass custom_objects={{'policy': cls}}")
         extra = {k: overrides.pop(k) for k in list(overrides) if k not in accepted}
-        hyper.update(overrides)
+        hyper = {**cls.settings_before_saved, **hyper, **overrides}
         hyper.pop(cls.data_argument, None)
         constructor: Any = cls
         with _header_errors(path, cls.__name__):

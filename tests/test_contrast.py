@@ -475,6 +475,7 @@ def test_model_files_keep_the_reward_and_old_files_load(mountaincar: BatchIRL, t
     v3 = BatchIRL.load(v3_path, device="cpu")
     assert not v3.reward_scores_next_state
     assert mountaincar.reward_tail == "soft" and v3.reward_tail == "clip"  # the tail such a file was made with
+    assert BatchIRL.load(v3_path, device="cpu", custom_objects={"reward_tail": "soft"}).reward_tail == "soft"
     t = old_transform
     clipped = (np.clip(loaded.learned_reward_raw(obs, acts), t["low"], t["high"]) - t["shift"]) / t["scale"]
     np.testing.assert_allclose(v3.learned_reward(obs, acts, landed), clipped, rtol=1e-5, atol=1e-6)

@@ -3,7 +3,7 @@ file adds to the offline base class's (:mod:`sb3_batchirl.irl.model_file`), and 
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 from sb3_batchirl.base_class import OfflineLearnMixin
 from sb3_batchirl.common.save_util import ModelFileError
@@ -32,6 +32,7 @@ class BatchIRLFiles(OfflineLearnMixin):
     contrast_kwargs: dict[str, Any]
     features: str
     _file_version: int
+    settings_before_saved: ClassVar[dict[str, Any]] = {"reward_tail": "clip"}  # files before v4 knew only the clip
 
     def _run_config(self) -> dict[str, Any]:
         """What a model resuming this run from a checkpoint must match."""
@@ -90,8 +91,6 @@ class BatchIRLFiles(OfflineLearnMixin):
                 )
             if "contrast" not in header["hyperparameters"]:  # v1 files were trained by the paper's loop
                 self.contrast, self.contrast_kwargs = None, {}
-            if "reward_tail" not in header["hyperparameters"]:  # files before v4 knew only the clip
-                self.reward_tail = "clip"
             super()._restore_state(header, tensors, path)
             restore_model_file(self, header, tensors, str(path))
             self._file_version = version

@@ -5,23 +5,22 @@ an offset. Neither changes which of two policies the reward prefers, but both ch
 episodes can end: a reward of one sign already says "keep going" (positive) or "finish" (negative). The sign is
 information the data hold, so it is taken from them:
 
-* **clip** (pessimism): bound the reward by its least and largest values on the demonstrations, so that no state
-  off the data pays more than the best the data show (nor less than the worst): an agent cannot find reward where
-  the demonstrations give no evidence of it (``tail="clip"``; BatchIRL's default keeps this bound above and softens
-  it below, next). A **gain** is capped lower, at the
-  ``cap_quantile`` quantile of its values on the demonstrations (BatchIRL's ``reward_cap_quantile``, default 0.9):
-  an expert that keeps going has no destination, so a step that pays more than its typical ones is a lure at the
-  edge of the data, where a reward linear in a basis extrapolates. Measured on fixed-horizon CartPole (100
-  demonstrations, model seed 2): fresh PPO leaned the pole into the rare steps paying the data's largest value and
-  fell (agent seeds 2-5: 0.04, 0.53, 0.14, 1.00 with the cap at the largest value; 1.00, 1.00, -0.01, 1.00 at the
-  0.9 quantile), while DQN, which climbs a flat top less reliably, lost one seed of three. A **cost** keeps its
-  largest value: its best states are the goals the demonstrations end in, and a flat top short of them is a
-  plateau to wait on (DQN on fixed-horizon MountainCar, seed 0: 0.00 with the 0.9 cap, 0.75 without). Below the
-  data's least value BatchIRL's default ``reward_tail="soft"`` (:class:`~sb3_batchirl.rewards.LearnedReward`)
-  keeps sloping back to the data in the lowest quarter of the unit instead of going flat: at a fixed horizon (100
-  demonstrations) fresh PPO succeeded on CartPole in 6 runs of 7 on it against 5 of 7 with the clip, DQN in 6 of 6
-  as with the clip, and PPO on the long pole scored 0.761 (0.633); on MountainCar PPO rose from 0.768 to 0.797 and DQN
-  fell from 0.982 to 0.708 (the design notes);
+* **clip** (pessimism): bound the reward by its least and largest values on the demonstrations, so that no state off
+  the data pays more than the best the data show (nor less than the worst): an agent cannot find reward where the
+  demonstrations give no evidence of it (``tail="clip"``; BatchIRL's default keeps this bound above and softens it
+  below, see the end of this item). A **gain** is capped lower, at the ``cap_quantile`` quantile of its values on the
+  demonstrations (BatchIRL's ``reward_cap_quantile``, default 0.9): an expert that keeps going has no destination, so
+  a step that pays more than its typical ones is a lure at the edge of the data, where a reward linear in a basis
+  extrapolates. Measured on fixed-horizon CartPole (100 demonstrations, model seed 2): fresh PPO leaned the pole into
+  the rare steps paying the data's largest value and fell (agent seeds 2-5: 0.04, 0.53, 0.14, 1.00 with the cap at the
+  largest value; 1.00, 1.00, -0.01, 1.00 at the 0.9 quantile), while DQN, which climbs a flat top less reliably, lost
+  one seed of three. A **cost** keeps its largest value: its best states are the goals the demonstrations end in, and
+  a flat top short of them is a plateau to wait on (DQN on fixed-horizon MountainCar, seed 0: 0.00 with the 0.9 cap,
+  0.75 without). Below the data's least value BatchIRL's default ``reward_tail="soft"``
+  (:class:`~sb3_batchirl.rewards.LearnedReward`) keeps sloping back to the data in the lowest quarter of the unit
+  instead of going flat: at a fixed horizon (100 demonstrations) fresh PPO succeeded on CartPole in 6 runs of 7 on it
+  against 5 of 7 with the clip, DQN in 6 of 6 as with the clip, and PPO on the long pole scored 0.761 (0.633); on
+  MountainCar PPO rose from 0.768 to 0.797 and DQN fell from 0.982 to 0.708 (the design notes);
 * **scale**: divide by the reward's range on the demonstrations, so that it spans exactly one unit there, [0, 1]
   or [-1, 0] after the sign rule: the size of the classic tasks' own per-step rewards, which agents' default
   hyperparameters are tuned to (a std-scaled reward sat some 10 units above 0 on CartPole, in Q-values of 1000);
