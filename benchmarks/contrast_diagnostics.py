@@ -258,14 +258,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--report-only", action="store_true")
     args = parser.parse_args(argv)
     overrides = parse_overrides(args.set)
-    tail = overrides.get("reward_tail", default_reward_tail())
+    tail = overrides.get("reward_tail", default_reward_tail())  # what the run's model will have
     args.out.mkdir(parents=True, exist_ok=True)
     if not args.report_only:
         done = _done(args.out / "runs.jsonl")
         for seed in args.seeds:
             for env_id in args.envs:
                 for n in args.n_demos:
-                    if (env_id, n, seed, json.dumps(without_tail(overrides), sort_keys=True), tail) in done:
+                    run = {"env": env_id, "n_demos": n, "seed": seed, "overrides": overrides, "reward_tail": tail}
+                    if _key(run) in done:
                         continue
                     row = run_one(env_id, n, seed, overrides, args.episodes)
                     with (args.out / "runs.jsonl").open("a") as log:

@@ -256,21 +256,19 @@ def source_config(source: str, overrides: dict[str, Any]) -> dict[str, Any]:
     return {}
 
 
-def default_reward_tail() -> str:
-    """BatchIRL's default ``reward_tail``."""
+def _batchirl_default(name: str) -> Any:
     from sb3_batchirl.irl.batch_irl import BatchIRL
 
-    return str(inspect.signature(BatchIRL.__init__).parameters["reward_tail"].default)
+    return inspect.signature(BatchIRL.__init__).parameters[name].default
+
+
+def default_reward_tail() -> str:
+    """BatchIRL's default ``reward_tail``."""
+    return str(_batchirl_default("reward_tail"))
 
 
 def _fraction(shared: dict[str, Any]) -> float:
-    from sb3_batchirl.irl.batch_irl import BatchIRL
-
-    return float(
-        shared.get(
-            "validation_fraction", inspect.signature(BatchIRL.__init__).parameters["validation_fraction"].default
-        )
-    )
+    return float(shared.get("validation_fraction", _batchirl_default("validation_fraction")))
 
 
 def baseline_reward(

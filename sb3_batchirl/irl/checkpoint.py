@@ -43,6 +43,7 @@ if TYPE_CHECKING:
     from sb3_batchirl.irl.batch_irl import BatchIRL
 
 __all__ = [
+    "ADDED_SETTINGS",
     "CHECKPOINT_KIND",
     "Checkpoint",
     "CheckpointMismatchError",
@@ -56,9 +57,10 @@ CHECKPOINT_KIND = "BatchIRLCheckpoint"
 CHECKPOINT_VERSION = 1
 STAGES = ("tril", "iteration")  # after the TRIL warm start; after an IRL iteration (0 = TRIL's evaluation)
 _UNCHECKED = ("verbose", "tensorboard_log")  # settings that do not change the result
-#: Constructor settings added after checkpoints were first written, with the value every earlier run had: a
-#: checkpoint whose configuration lacks one was made with that value, so it still resumes.
-_ADDED_SETTINGS: dict[str, Any] = {"reward_tail": "clip"}
+#: Constructor settings added after checkpoints and model files were first written, with the value every earlier run
+#: had: a checkpoint whose configuration lacks one was made with that value, so it still resumes, and a model file
+#: that lacks one loads with it (``BatchIRL.settings_before_saved``).
+ADDED_SETTINGS: dict[str, Any] = {"reward_tail": "clip"}
 
 
 class CheckpointMismatchError(ValueError):
@@ -353,7 +355,7 @@ class Checkpoint:
 
     def check_model(self, model: BatchIRL) -> None:
         """Refuse a resuming model whose configuration, device or train/validation data differ."""
-        saved = {**_ADDED_SETTINGS, **self.header["config"]}
+        saved = {**ADDED_SETTINGS, **self.header["config"]}
         current = model.run_state.config or {}
         diff = sorted(k for k in set(saved) | set(current) if saved.get(k) != current.get(k))
         if diff:

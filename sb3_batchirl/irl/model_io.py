@@ -32,7 +32,7 @@ class BatchIRLFiles(OfflineLearnMixin):
     contrast_kwargs: dict[str, Any]
     features: str
     _file_version: int
-    settings_before_saved: ClassVar[dict[str, Any]] = {"reward_tail": "clip"}  # files before v4 knew only the clip
+    settings_before_saved: ClassVar[dict[str, Any]] = ckpt.ADDED_SETTINGS  # files before v4 knew only the clip
 
     def _run_config(self) -> dict[str, Any]:
         """What a model resuming this run from a checkpoint must match."""
