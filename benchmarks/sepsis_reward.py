@@ -126,6 +126,9 @@ def run(control: str, source: str, seed: int, st: dict[str, Any]) -> dict[str, A
     row: dict[str, Any] = {"control": control, "source": label, "mode": mode, "seed": seed}
     if irl is not None:
         row["overrides"], row["reward_tail"] = st["overrides"], irl.reward_tail
+        if irl.reward_transform is not None:  # what the settings chose ("auto" reads the data's cues)
+            row["reward_sign"] = irl.reward_transform["sign"]
+            row["reward_basis"] = getattr(irl.reward_features.state_features, "kind", "phi")
     row["train_seconds"] = time.perf_counter() - began
     table = reward_table(reward, "state_action" if source == "sign" else mode, buffer, model, control, drop)
     best, _ = plan.optimal_policy(model, table, gamma, control)
@@ -179,6 +182,19 @@ def reward_tail(row: dict[str, Any]) -> str:
     return str(row.get("reward_tail", "clip")) if "overrides" in row else "-"
 
 
+def choices(row: dict[str, Any]) -> str:
+    """A BatchIRL row's reward sign and basis as ``"sign / basis"`` (else "-"). Rows made before they were recorded
+    are from before "auto" read the data's cues, when it chose a cost on the quadratic basis here: their overrides,
+    else those."""
+    if "overrides" not in row:
+        return "-"
+    if "reward_sign" in row:  # the basis by its setting's name: phi is whatever feature map the IRL ran on
+        return f"{row['reward_sign']} / {'quadratic' if row['reward_basis'] == 'quadratic' else 'phi'}"
+    overrides = row["overrides"]
+    basis = overrides.get("contrast_kwargs", {}).get("discriminator_features", "quadratic")
+    return f"{overrides.get('reward_sign', 'cost')} / {basis}"
+
+
 def markdown_table(rows: Sequence[dict[str, Any]], refs: dict[str, Any]) -> str:
     """One line per (control, source): survival of the R-optimal and copied policies, and the expected R ranking."""
     lines = [
@@ -186,12 +202,17 @@ def markdown_table(rows: Sequence[dict[str, Any]], refs: dict[str, Any]) -> str:
         f"optimal {PUBLISHED['optimal']}; exact here: clinicians {refs['clinicians']['survival']:.3f} "
         f"({refs['clinicians']['expected_steps']:.1f} steps). Optimal: planning on P(survive next), gamma 0.9999.",
         "",
-        "| control | reward | mode | tail | seeds | R-optimal survival | its steps | BatchIRL policy | TRIL pi_0 "
-        "| BC | random / optimal (exact) | R clinicians / random / R-optimal (per step) | clinicians > random |",
-        "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| control | reward | mode | sign / basis | tail | seeds | R-optimal survival | its steps | BatchIRL policy "
+        "| TRIL pi_0 | BC | random / optimal (exact) | R clinicians / random / R-optimal (per step) "
+        "| clinicians > random |",
+        "|---|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    for control, source, mode in sorted({(r["control"], r["source"], r["mode"]) for r in rows}):
-        group = [r for r in rows if (r["control"], r["source"], r["mode"]) == (control, source, mode)]
+
+    def key(row: dict[str, Any]) -> tuple[str, str, str, str]:
+        return row["control"], row["source"], row["mode"], choices(row)
+
+    for control, source, mode, chosen in sorted({key(r) for r in rows}):
+        group = [r for r in rows if key(r) == (control, source, mode, chosen)]
         ref = refs[control]
         copied = [_cell([r[k] for r in group]) if k in group[0] else "" for k in ("batchirl_survival", "tril_survival")]
         per_step = " / ".join(_cell([r[f"R_per_step_{p}"] for r in group]) for p in ("clinicians", "random", "optimal"))
@@ -201,8 +222,8 @@ def markdown_table(rows: Sequence[dict[str, Any]], refs: dict[str, Any]) -> str:
             _cell([r["optimal_expected_steps"] for r in group], 1),
         )
         lines.append(
-            f"| {control} ({N_ACTIONS[control]}) | {source} | {mode} | {reward_tail(group[0])} | {len(group)} "
-            f"| {survival} | {steps} "
+            f"| {control} ({N_ACTIONS[control]}) | {source} | {mode} | {chosen} | {reward_tail(group[0])} "
+            f"| {len(group)} | {survival} | {steps} "
             f"| {copied[0]} | {copied[1]} | {_cell(list(ref['bc_survival'].values()))} "
             f"| {ref['random']['survival']:.3f} / {ref['optimal']['survival']:.3f} | {per_step} "
             f"| {ranked}/{len(group)} |"

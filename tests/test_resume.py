@@ -22,6 +22,7 @@ from sb3_batchirl.common.save_util import ModelFileError
 from sb3_batchirl.dsfn.dsfn import DSFN
 from sb3_batchirl.irl import max_margin
 from sb3_batchirl.irl.checkpoint import CheckpointMismatchError, read_checkpoint
+from sb3_batchirl.irl.data_cues import AUTO_RULES
 from sb3_batchirl.offline_dqn.losses import DoubleDQNLoss
 from sb3_batchirl.offline_dqn.offline_dqn import OfflineDDQN
 from sb3_batchirl.tril.policies import TRILNetwork
@@ -229,6 +230,24 @@ def test_a_checkpoint_from_before_reward_tail_resumes_at_the_clip(
     resumed = make(demos, reward_tail="clip").learn(resume_from=older)
     assert_same_run(resumed, reference)  # the tail is the reward transform's alone: the same run otherwise
     assert resumed.reward_transform is not None and resumed.reward_transform["tail"] == "clip"
+
+
+def test_a_checkpoint_from_before_the_data_cues_resumes_under_the_first_rules(
+    demos: DemonstrationBuffer, reference: BatchIRL, tmp_path: Path
+) -> None:
+    path = tmp_path / "run.zip"
+    with pytest.MonkeyPatch.context() as patch:
+        crash_on_call(patch, DSFN, "evaluate", 1)
+        with pytest.raises(SimulatedKillError):
+            make(demos, checkpoint_path=path).learn()
+    header = model_header(path)
+    assert header["config"].pop("auto_rules") == AUTO_RULES  # as an earlier version wrote it: no entry
+    older = tmp_path / "older.zip"
+    rewrite_zip(path, older, {"header.json": json.dumps(header).encode()})
+    resumed = make(demos, checkpoint_path=tmp_path / "again.zip").learn(resume_from=older)
+    assert not resumed.run_state.reads_cues and resumed.run_state.config["auto_rules"] == 1
+    assert model_header(tmp_path / "again.zip")["config"]["auto_rules"] == 1  # and its checkpoints keep them
+    assert_same_run(resumed, reference)  # MountainCar's endings are goals and its actions steer: the same run
 
 
 def test_resume_refuses_other_data_config_budget_and_files(demos: DemonstrationBuffer, tmp_path: Path) -> None:

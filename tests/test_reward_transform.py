@@ -30,6 +30,8 @@ def _demos(terminated: bool, n_traj: int = 20, length: int = 50) -> Demonstratio
     n = n_traj * length
     ends = np.arange(n) % length == length - 1
     walks = np.cumsum(rng.normal(scale=0.02, size=(n_traj, length + 1, 4)), axis=1).astype(np.float32)
+    if terminated:  # each ends in a goal: a state of its own kind, so the sign rule reads the ending as one
+        walks[:, -1, 0] = 1.0
     return DemonstrationBuffer(
         gym.make("CartPole-v1").observation_space,
         spaces.Discrete(2),

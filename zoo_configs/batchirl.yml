@@ -26,7 +26,7 @@ default:
   contrast: [random, "pi0:0.5", "pi0:0.25"]  # rolled out in a dynamics ensemble; null (+ max_margin): the paper
   contrast_kwargs: {}          # horizon 10, n_starts 1000, n_members 5, disagreement_quantile 0.99, ...
   reward_cap_quantile: 0.9     # a gain reward's upper clip: this quantile of w.phi on the data (1.0: largest)
-  reward_sign: auto            # `auto` (cost if the data end by termination, else gain), cost, gain, centred
+  reward_sign: auto            # `auto` (data ending at goals: cost; by outcomes: centred; else gain), cost, gain, centred
   reward_tail: soft            # below the data's least w.phi: `soft` (a slope back to the data) or `clip` (flat)
   estimator: dsfn              # off-policy mu: `dsfn` (the paper) or `lstd_mu` (baseline)
   features: tril               # phi: `tril` (learned, the paper) or `handmade` (baseline)

@@ -113,6 +113,12 @@ class DynamicsEnsemble:
         coef[:, -1] = np.linalg.solve(weighted.T @ feats + penalty, weighted.T @ targets[rows, -1])
         return coef
 
+    @property
+    def change_std(self) -> np.ndarray:
+        """(obs_dim,) the per-entry std of the training data's state change ``s' - s`` (1 where it is constant): the
+        unit of :meth:`disagreement`."""
+        return self._delta_std.copy()
+
     def predict(self, observations: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Every member's prediction: (K, B, obs_dim) next observations and (K, B) termination scores."""
         obs = np.asarray(observations, dtype=np.float64).reshape(len(observations), -1)

@@ -102,10 +102,11 @@ class BatchIRL(LearnedRewardProperties, IterationSteps, BatchIRLFiles, BaseAlgor
     :param reward_cap_quantile: where :attr:`learned_reward` is a gain (the demonstrations mostly end by a time
         limit), its upper clip is this quantile of ``w . phi`` on the training demonstrations (1.0: their largest
         value); a cost keeps its largest value (:mod:`sb3_batchirl.irl.reward_transform`)
-    :param reward_sign: the sign of :attr:`learned_reward`: ``"auto"`` (a cost when most demonstrations end by
-        termination, read as reaching a goal; else a gain), ``"cost"``, ``"gain"``, or ``"centred"`` (mean 0 on the
-        demonstrations: for episodes that end by outcomes good and bad, such as discharge and death, where neither
-        ending nor going on should pay by itself)
+    :param reward_sign: the sign of :attr:`learned_reward`: ``"auto"`` (a gain when most demonstrations are cut by
+        a time limit; when most end by termination, a cost if the states they end in tell the endings apart, read as
+        goals reached, else centred, :mod:`sb3_batchirl.irl.data_cues`), ``"cost"``, ``"gain"``, or ``"centred"``
+        (mean 0 on the demonstrations: for episodes that end by outcomes good and bad, such as discharge and death,
+        where neither ending nor going on should pay by itself)
     :param reward_tail: :attr:`learned_reward` below the demonstrations' least ``w . phi``: ``"soft"`` (a slope
         that keeps pointing back to the data, in the lowest quarter of the unit,
         :class:`~sb3_batchirl.rewards.LearnedReward`) or ``"clip"`` (flat at it); measured in
@@ -419,5 +420,10 @@ class BatchIRL(LearnedRewardProperties, IterationSteps, BatchIRLFiles, BaseAlgor
         self.policy.set_training_mode(False)
         assert self.run_state.train is not None  # set by _run
         self.reward_transform = fit_reward_transform(
-            self.learned_reward_raw, self.run_state.train, self.reward_cap_quantile, self.reward_sign, self.reward_tail
+            self.learned_reward_raw,
+            self.run_state.train,
+            self.reward_cap_quantile,
+            self.reward_sign,
+            self.reward_tail,
+            read_endings=self.run_state.reads_cues,
         )

@@ -36,6 +36,7 @@ from gymnasium import spaces
 from sb3_batchirl.base_class import encode_policy_kwargs
 from sb3_batchirl.common.save_util import ModelFileError, load_archive, save_archive, space_to_dict
 from sb3_batchirl.data.buffer import DemonstrationBuffer
+from sb3_batchirl.irl.data_cues import AUTO_RULES
 from sb3_batchirl.irl.records import IRLIteration
 from sb3_batchirl.tril.tril import TRIL
 
@@ -119,6 +120,7 @@ def run_config(
         encoded = policy_kwargs
     config = {
         **hyper,
+        "auto_rules": AUTO_RULES,
         "policy": policy,
         "policy_kwargs": encoded,
         "device": device.type,
@@ -355,8 +357,10 @@ class Checkpoint:
 
     def check_model(self, model: BatchIRL) -> None:
         """Refuse a resuming model whose configuration, device or train/validation data differ."""
-        saved = {**ADDED_SETTINGS, **self.header["config"]}
-        current = model.run_state.config or {}
+        saved = {**ADDED_SETTINGS, "auto_rules": 1, **self.header["config"]}
+        # A run resumes under the rules of "auto" it began with (a checkpoint without them: the first rules).
+        current = {**(model.run_state.config or {}), "auto_rules": saved["auto_rules"]}
+        model.run_state.config = current
         diff = sorted(k for k in set(saved) | set(current) if saved.get(k) != current.get(k))
         if diff:
             details = "; ".join(f"{k}: checkpoint {saved.get(k)!r}, model {current.get(k)!r}" for k in diff[:5])

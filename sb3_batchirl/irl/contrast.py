@@ -38,6 +38,7 @@ __all__ = [
     "check_contrast",
     "check_contrast_choice",
     "contrast_gaps",
+    "contrast_model",
     "rollout_contrast",
     "rollout_features",
 ]
@@ -45,7 +46,7 @@ __all__ = [
 #: Uniform random and ``pi_0`` with half and a quarter of its actions random (the prototype's contrast).
 DEFAULT_CONTRAST: tuple[str, ...] = ("random", "pi0:0.5", "pi0:0.25")
 #: The discriminator's bases: ``"auto"`` is ``"quadratic"`` for ``Box`` observations of at most
-#: :data:`~sb3_batchirl.features.MAX_QUADRATIC_OBS_DIM` entries and ``"phi"`` otherwise.
+#: :data:`~sb3_batchirl.features.MAX_QUADRATIC_OBS_DIM` entries whose actions steer the state, ``"phi"`` otherwise.
 DISCRIMINATOR_FEATURES: tuple[str, ...] = ("auto", "quadratic", "phi")
 
 
@@ -69,7 +70,9 @@ class ContrastSettings:
         (the IRL feature map) or ``"quadratic"`` (the standardised state and its pairwise products, plus the
         action's one-hot). Measured on fixed-horizon CartPole (100 demonstrations): fresh PPO scored 0.04 (seed
         0) on the reward linear in TRIL's ``phi``, which rose along the cart's position, a direction the contrast
-        never varies, and 1.00, 0.40 and 1.00 (seeds 0-2) on the quadratic one
+        never varies, and 1.00, 0.40 and 1.00 (seeds 0-2) on the quadratic one. ``"auto"`` takes the quadratic
+        basis for ``Box`` observations of at most 64 entries where actions decide where they lead
+        (:func:`~sb3_batchirl.irl.data_cues.actions_steer`), else ``phi``
     :param background_share: with a state basis, this share of the contrast's weight goes to background states
         drawn around the expert's (noise-contrastive estimation): every direction then gets a curvature that
         falls off the data, where the roll-outs alone leave some to chance. Measured on fixed-horizon CartPole:
@@ -138,9 +141,14 @@ class ContrastSettings:
             )
         return settings
 
-    def discriminator_basis(self, observation_space: spaces.Space) -> str:
-        """``"quadratic"`` or ``"phi"``: :attr:`discriminator_features` with ``"auto"`` resolved for the space.
+    def discriminator_basis(self, observation_space: spaces.Space, steers: Callable[[], bool] | None = None) -> str:
+        """``"quadratic"`` or ``"phi"``: :attr:`discriminator_features` with ``"auto"`` resolved for the space and,
+        where the space allows the quadratic basis, by ``steers``: whether actions decide where they lead
+        (:func:`~sb3_batchirl.irl.data_cues.actions_steer`; a state reward guides an agent only as far as they do).
 
+        :param observation_space: the demonstrations' observation space
+        :param steers: asked only for a ``Box`` of at most :data:`~sb3_batchirl.features.MAX_QUADRATIC_OBS_DIM`
+            entries under ``"auto"``; None counts as True
         :raises ValueError: ``"quadratic"`` asked for observations that are not a ``Box``
         """
         box = isinstance(observation_space, spaces.Box)
@@ -152,7 +160,7 @@ class ContrastSettings:
         if self.discriminator_features != "auto":
             return self.discriminator_features
         small = box and int(np.prod(observation_space.shape or (1,))) <= MAX_QUADRATIC_OBS_DIM
-        return "quadratic" if small else "phi"
+        return "quadratic" if small and (steers is None or steers()) else "phi"
 
 
 def _parse_entry(entry: Any) -> tuple[str, float | None]:
@@ -233,6 +241,11 @@ def capped(buffer: DemonstrationBuffer, settings: ContrastSettings, seed: int | 
     return buffer.subsample_transitions(settings.max_fit_transitions, seed=0 if seed is None else seed)
 
 
+def contrast_model(train: DemonstrationBuffer, settings: ContrastSettings, seed: int | None) -> DynamicsModel:
+    """The dynamics ensemble the contrast roll-outs step in, fitted on :func:`capped` rows of ``train``."""
+    return fit_dynamics(capped(train, settings, seed), settings.n_members, seed, n_features=settings.dynamics_features)
+
+
 def _policy_fn(entry: Any, pi0: Any, n_actions: int, rng: np.random.Generator) -> Callable[[np.ndarray], np.ndarray]:
     kind, eps = _parse_entry(entry)
 
@@ -271,8 +284,7 @@ def rollout_contrast(
     :param model: a dynamics model to use instead of fitting an ensemble (an exact one in tests)
     """
     if model is None:
-        fit_rows = capped(train, settings, seed)
-        model = fit_dynamics(fit_rows, settings.n_members, seed, n_features=settings.dynamics_features)
+        model = contrast_model(train, settings, seed)
     rng = np.random.default_rng(seed)
     held_out = capped(val, settings, seed).flat()
     _, _, calibration = model.step(held_out["observations"], held_out["actions"], rng)

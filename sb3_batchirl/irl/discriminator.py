@@ -8,13 +8,16 @@ demonstrations end in weigh as absorbing states, and Gaussian background states 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from functools import partial
 from typing import Any
 
 import numpy as np
 from gymnasium import spaces
 
+from sb3_batchirl.common.logistic import fit_logistic
 from sb3_batchirl.data.buffer import DemonstrationBuffer
+from sb3_batchirl.dynamics.ensemble import DynamicsEnsemble
 from sb3_batchirl.features import StateActionFeatures, quadratic_feature_map
 from sb3_batchirl.irl.contrast import (
     ContrastRollouts,
@@ -22,9 +25,11 @@ from sb3_batchirl.irl.contrast import (
     capped,
     check_contrast,
     contrast_gaps,
+    contrast_model,
     rollout_contrast,
     rollout_features,
 )
+from sb3_batchirl.irl.data_cues import actions_steer
 from sb3_batchirl.irl.reward_transform import goal_states
 
 __all__ = [
@@ -149,8 +154,8 @@ def discriminator_weights(
     the reward is a function of the state alone). With ``gamma``, the goal states the demonstrations end in join
     the expert's side as absorbing states, weighted by their discounted occupancy (:func:`absorbing_states`). With
     ``background = (states, share)`` those states join the contrast with ``share`` of its weight.
-    The columns are standardised (weighted, both classes together) before the L2 penalty applies. Solved by
-    Newton's method (IRLS) on the L2-penalised log-loss: a strictly convex problem, exact and deterministic.
+    Solved by :func:`~sb3_batchirl.common.logistic.fit_logistic` (the columns standardised before the L2 penalty
+    applies; Newton's method on a strictly convex problem, exact and deterministic).
     ``collapse_actions`` (with ``states_only`` and a concat-layout map) fits one row per state instead of one per
     state and action: the same weights, ``n_actions`` times fewer rows; ``False`` builds every pair.
     """
@@ -159,30 +164,8 @@ def discriminator_weights(
     )
     y = np.concatenate([np.ones(len(expert)), np.zeros(len(contrast))])
     sample_w = np.concatenate([expert_w, contrast_w])
-    # Standardised columns, so the L2 penalty weighs every feature alike whatever the basis's scale (the feature
-    # maps' constant scale keeps ||phi|| <= 1, which with an unbounded basis shrinks every column); constant
-    # columns get no weight.
-    x = np.concatenate([expert, contrast])
-    centre = sample_w @ x
-    spread = np.sqrt(sample_w @ (x - centre) ** 2)
-    varies = spread > 1e-12 * max(float(spread.max()), 1e-300)
-    x = np.where(varies, (x - centre) / np.where(varies, spread, 1.0), 0.0)
-    x = np.concatenate([x, np.ones((len(x), 1))], axis=1)  # bias column
-    penalty = np.full(x.shape[1], float(l2))
-    penalty[-1] = 1e-10  # the bias is not penalised (a tiny ridge keeps the Hessian invertible)
-    theta = np.zeros(x.shape[1])
-    for _ in range(newton_steps):
-        p = 1.0 / (1.0 + np.exp(-(x @ theta)))
-        grad = x.T @ (sample_w * (p - y)) + penalty * theta
-        hess = (x * (sample_w * p * (1.0 - p))[:, None]).T @ x + np.diag(penalty)
-        step = np.linalg.solve(hess, grad)
-        theta -= step
-        if float(np.max(np.abs(step))) < 1e-10:
-            break
-    if not np.all(np.isfinite(theta)):
-        raise FloatingPointError("the contrast discriminator's weights are NaN/inf")
-    accuracy = float(sample_w @ ((x @ theta > 0) == (y > 0.5)))
-    w = np.where(varies, theta[:-1] / np.where(varies, spread, 1.0), 0.0)  # back to the basis's own units
+    fit = fit_logistic(np.concatenate([expert, contrast]), y, sample_w, l2, newton_steps)
+    w, accuracy = fit.weights, fit.accuracy
     norm = float(np.linalg.norm(w))
     return (w / norm if norm > 0 else w), accuracy
 
@@ -196,16 +179,22 @@ def fit_discriminator(
     settings: ContrastSettings,
     seed: int | None,
     gamma: float | None = None,
+    read_cues: bool = True,
 ) -> tuple[np.ndarray, list[ContrastRollouts], StateActionFeatures]:
     """``weight_method="discriminator"`` from scratch: the roll-outs, then the discriminator's unit ``w`` and the
     basis it is linear in (``feature_map`` itself, or a quadratic one fitted to the training states).
 
     It depends on the data split, ``pi_0``, ``phi``, the settings and the seed only (not on any IRL iterate). The
     expert side is the same seeded draw of at most ``settings.max_fit_transitions`` the ensemble is fitted on.
+    With ``read_cues``, ``"auto"`` asks the ensemble whether actions steer (:func:`actions_steer`, on ``val``).
     """
-    rollouts = rollout_contrast(contrast, train, val, pi0, settings, seed)
-    basis, quadratic = feature_map, settings.discriminator_basis(train.observation_space) == "quadratic"
+    model = contrast_model(train, settings, seed)
+    rollouts = rollout_contrast(contrast, train, val, pi0, settings, seed, model)
+    steers: Callable[[], bool] | None = None  # asked only where the space allows the quadratic basis
+    if read_cues and isinstance(model, DynamicsEnsemble):
+        steers = partial(actions_steer, model, capped(val, settings, seed))
     fit_rows = capped(train, settings, seed)
+    basis, quadratic = feature_map, settings.discriminator_basis(train.observation_space, steers) == "quadratic"
     background = None
     if quadratic:
         fit_flat = fit_rows.flat()
@@ -231,16 +220,18 @@ def weight_step_inputs(
     feature_map: StateActionFeatures,
     gamma: float,
     seed: int | None,
+    read_cues: bool = True,
 ) -> tuple[np.ndarray | None, np.ndarray | None, list[ContrastRollouts], StateActionFeatures | None]:
     """What BatchIRL's weight step needs from the contrast: ``(QP rows or None, discriminator w or None, roll-outs,
     the discriminator's basis or None)``.
 
     Private generators only (the global RNGs are untouched), so a resumed run rebuilds exactly this.
+    ``read_cues`` is :func:`fit_discriminator`'s.
     """
     check_contrast(contrast)  # a saved file's "user:NAME" placeholder cannot be learned from
     settings = ContrastSettings.from_kwargs(contrast_kwargs)
     if weight_method == "discriminator":
-        w, rollouts, basis = fit_discriminator(contrast, train, val, pi0, feature_map, settings, seed, gamma)
+        w, rollouts, basis = fit_discriminator(contrast, train, val, pi0, feature_map, settings, seed, gamma, read_cues)
         return None, w, rollouts, basis
     rollouts = rollout_contrast(contrast, train, val, pi0, settings, seed)
     return contrast_gaps(rollouts, train, feature_map, gamma, settings.horizon), None, rollouts, None

@@ -71,6 +71,7 @@ class IterationSteps(RunStateProperties):
                 fm,
                 self.gamma,
                 self.seed,
+                read_cues=self.run_state.reads_cues,
             )
         self.run_state.reward_features = None if basis is None or basis is fm else basis.to(self.device)
         return gaps, w

@@ -53,8 +53,9 @@ class LearnedRewardProperties(RunStateProperties):
         the training demonstrations and the goal states they end in, ``high`` the largest for a cost and the
         ``reward_cap_quantile`` quantile for a gain (off the data the reward never pays more than the data show,
         nor less), ``scale = high - low``, and the sign rule sets ``shift``: a cost in [-1, 0] when most
-        demonstrations end by termination, otherwise a gain in [0, 1] (``reward_sign`` overrides the rule;
-        ``"centred"`` has mean 0 on the data). A
+        demonstrations end by termination in states that tell the ending apart (goals), mean 0 on the data
+        (``"centred"``) when they end where the state does not tell, otherwise a gain in [0, 1] (``reward_sign``
+        overrides the rule). A
         transform with ``tail="soft"`` keeps a slope below ``low`` instead (see
         :class:`~sb3_batchirl.rewards.LearnedReward`). None of this changes which of two states the reward prefers
         on the data's range. :attr:`learned_reward_raw` is the untransformed ``w . phi``. A file from before the

@@ -24,12 +24,13 @@ information the data hold, so it is taken from them:
 * **scale**: divide by the reward's range on the demonstrations, so that it spans exactly one unit there, [0, 1]
   or [-1, 0] after the sign rule: the size of the classic tasks' own per-step rewards, which agents' default
   hyperparameters are tuned to (a std-scaled reward sat some 10 units above 0 on CartPole, in Q-values of 1000);
-* **sign rule**: when most demonstrations end by termination (the expert reached its goal), shift so that the
-  reward is <= 0 everywhere (a cost: ending sooner pays); when most are cut by a time limit (the expert kept
-  going), so that it is >= 0 everywhere (surviving pays). The rule reads an ending as a goal, which logged
-  decisions need not be: a patient's stay ends by discharge or by death. BatchIRL's ``reward_sign`` overrides it:
-  ``"cost"``, ``"gain"``, or ``"centred"``, zero mean on the demonstrations (in ``[low - mean, high - mean]``
-  over the unit), so that neither ending nor going on pays by itself and only where the reward varies does.
+* **sign rule**: when most demonstrations end by termination in states that tell the ending apart (the expert
+  reached its goal, :func:`~sb3_batchirl.irl.data_cues.endings_are_goals`), shift so that the reward is <= 0
+  everywhere (a cost: ending sooner pays); when they end where the state does not tell (an outcome: a patient's
+  stay ends by discharge or by death), so that it has zero mean on the demonstrations (``"centred"``, in
+  ``[low - mean, high - mean]`` over the unit: neither ending nor going on pays by itself, only where the reward
+  varies does); when most are cut by a time limit (the expert kept going), so that it is >= 0 everywhere
+  (surviving pays). BatchIRL's ``reward_sign`` overrides it: ``"cost"``, ``"gain"`` or ``"centred"``.
   Measured on ICU-Sepsis (10,000 clinician patients, exact planning, ``benchmarks/sepsis_reward.py``): on
   ``phi(s, a)`` the planner survives 0.781 on the cost (seed 0) and 0.785 centred (5 actions, 3 seeds; 0.787 with
   all 25), against the clinicians' 0.782.
@@ -44,11 +45,13 @@ import numpy as np
 from sb3_batchirl.common.chunks import even_slices
 from sb3_batchirl.common.policies import CHUNK_ROWS
 from sb3_batchirl.data.buffer import DemonstrationBuffer
+from sb3_batchirl.irl.data_cues import endings_are_goals
 from sb3_batchirl.rewards import LEGACY_TAIL_SHARE, TAIL_SHARE, TAILS, LearnedReward, transition_rewards
 
 __all__ = [
     "REWARD_CAP_QUANTILE",
     "REWARD_SIGNS",
+    "auto_sign",
     "check_cap_quantile",
     "check_reward_settings",
     "check_reward_sign",
@@ -71,6 +74,15 @@ def demonstrations_end_by_termination(demos: DemonstrationBuffer) -> bool:
     return bool(demos.traj_terminated.mean() > 0.5)
 
 
+def auto_sign(demos: DemonstrationBuffer, read_endings: bool = True) -> str:
+    """The sign rule: ``"gain"`` when most demonstrations are cut by a time limit; when most end by termination,
+    ``"cost"`` if the states they end in tell the endings apart (goals), else ``"centred"`` (outcomes); with
+    ``read_endings=False`` every ending is a goal."""
+    if not demonstrations_end_by_termination(demos):
+        return "gain"
+    return "cost" if not read_endings or endings_are_goals(demos) else "centred"
+
+
 def goal_states(demos: DemonstrationBuffer) -> np.ndarray:
     """The terminal next states of the trajectories that end by termination (their goals), (k, *obs_shape)."""
     return demos.flat()["next_observations"][demos.traj_ends[demos.traj_terminated] - 1]
@@ -82,6 +94,7 @@ def fit_reward_transform(
     cap_quantile: float = REWARD_CAP_QUANTILE,
     sign: str = "auto",
     tail: str = "clip",
+    read_endings: bool = True,
 ) -> dict[str, Any]:
     """``{"shift", "scale", "sign", "low", "high", "tail", "tail_share", "cap_quantile"}`` for ``raw`` (the
     untransformed ``w . phi``) from the demonstrations' steps (their next states, for a reward that scores them)
@@ -93,6 +106,8 @@ def fit_reward_transform(
         a cost's and a centred reward's ``high`` is always the largest value
     :param sign: one of :data:`REWARD_SIGNS`; ``"auto"`` is the sign rule
     :param tail: one of :data:`~sb3_batchirl.rewards.TAILS`, the map below ``low``
+    :param read_endings: the sign rule reads endings that the state does not tell apart as outcomes (a centred
+        reward, :func:`~sb3_batchirl.irl.data_cues.endings_are_goals`); False reads every ending as a goal
     :return: JSON-able transform: ``sign`` is ``"cost"`` (<= 0), ``"gain"`` (>= 0) or ``"centred"`` (mean 0 on
         the data), ``low`` the raw reward's least value on the data and ``high`` its cap, ``shift`` and ``scale``
         the clipped tail's linear map (``scale`` is also the soft tail's unit), ``tail`` and the soft tail's share
@@ -113,7 +128,7 @@ def fit_reward_transform(
     if len(goals):  # the goal states the demonstrations end in count as demonstration states (absorbing ones)
         values = np.concatenate([values, raw.all_actions(goals).reshape(-1).astype(np.float64)])
     if sign == "auto":
-        sign = "cost" if demonstrations_end_by_termination(demos) else "gain"
+        sign = auto_sign(demos, read_endings)
     quantile = float(cap_quantile) if sign == "gain" else 1.0
     low, high = float(values.min()), float(np.quantile(values, quantile))
     ends = {"cost": high, "gain": low}

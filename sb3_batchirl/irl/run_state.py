@@ -16,6 +16,7 @@ import torch as th
 from sb3_batchirl.common.type_aliases import Estimator
 from sb3_batchirl.data.buffer import DemonstrationBuffer
 from sb3_batchirl.features import StateActionFeatures
+from sb3_batchirl.irl.data_cues import AUTO_RULES
 from sb3_batchirl.irl.records import IRLIteration
 
 if TYPE_CHECKING:
@@ -66,6 +67,12 @@ class BatchIRLRunState:
     """The off-policy estimator of ``mu^pi`` (DSFN or LSTD-mu), warm-started across iterations."""
     solver: OfflineDDQN | None = None
     """The MDP solver (offline Double DQN), warm-started across iterations."""
+
+    @property
+    def reads_cues(self) -> bool:
+        """Whether ``"auto"`` settings read the data's cues (:mod:`sb3_batchirl.irl.data_cues`): the rules the run
+        began with, recorded in :attr:`config` (a run resumed from an older checkpoint keeps the older rules)."""
+        return int((self.config or {}).get("auto_rules", AUTO_RULES)) >= 2
 
     def forget_run(self) -> None:
         """Drop what a previous run chose or built from the data, before a run (re)starts from a checkpoint."""
