@@ -3,9 +3,10 @@
 ``benchmarks.transfer`` ties the agent's seed to the seed of the BatchIRL model whose reward it trains on, so one
 failing row cannot say which of the two failed. Here every reward model of ``--model-seeds`` (BatchIRL at the
 defaults on ``--n-demos`` demonstrations; the transfer benchmark's cached model is used when there) trains a fresh
-zoo agent for every seed of ``--agent-seeds`` in the fixed-horizon version of the task, in the transfer benchmark's
-own way (``state_action`` mode, ``zoo_configs/transfer_agents.yml``), and each agent is scored by the original task's
-true return. Then every agent's first scoring episode, replayed in the fixed-horizon env for its full length, is
+zoo agent for every seed of ``--agent-seeds`` in the fixed-horizon version of the task (of its changed-dynamics
+variant with ``--variant``), in the transfer benchmark's own way (``state_action`` mode,
+``zoo_configs/transfer_agents.yml``), and each agent is scored by the true return of the task (or variant) with
+early ends. Then every agent's first scoring episode, replayed in the fixed-horizon env for its full length, is
 summed under every model's reward: if each reward pays the agents that succeed more than those that fail, the
 reward orders them and a failure is the agent's optimisation, not a reward that prefers failing.
 
@@ -29,11 +30,11 @@ import torch as th
 
 from benchmarks.grid import EVAL_SEED_OFFSET
 from benchmarks.quality import normalised
-from benchmarks.transfer import FULL, irl_path, train_irl
+from benchmarks.transfer import FULL, VARIANT_OF, irl_path, train_irl
 from benchmarks.transfer_agents import agent_config, score, train_agent
 from benchmarks.transfer_rewards import make_reward, source_config
 from sb3_batchirl.cli.zoo import parse_overrides
-from sb3_batchirl.data.bundled import load_demonstrations
+from sb3_batchirl.data.bundled import BUNDLED_ENVS, load_demonstrations
 from sb3_batchirl.envs.fixed_horizon import FIXED_HORIZON_OF
 
 CACHE = Path("benchmarks/results/transfer_fixed_horizon")
@@ -59,7 +60,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     from sb3_batchirl.irl.batch_irl import BatchIRL
 
     parser = argparse.ArgumentParser(prog="python -m benchmarks.transfer_seeds", description=__doc__)
-    parser.add_argument("--env", default="CartPole-v1", choices=sorted(FIXED_HORIZON_OF))
+    parser.add_argument("--env", default="CartPole-v1", choices=BUNDLED_ENVS)
+    parser.add_argument(
+        "--variant", action="store_true", help="train and score in the env's changed-dynamics variant instead"
+    )
     parser.add_argument("--agent", default="ppo", choices=("ppo", "dqn"))
     parser.add_argument("--n-demos", type=int, default=100)
     parser.add_argument("--model-seeds", type=int, nargs="+", default=[0, 2])
@@ -70,7 +74,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parser.parse_args(argv)
     th.set_num_threads(1)
     overrides = parse_overrides(args.set)
-    target, irl = FIXED_HORIZON_OF[args.env], source_config("learned", overrides)
+    task = VARIANT_OF[args.env] if args.variant else args.env
+    target, irl = FIXED_HORIZON_OF[task], source_config("learned", overrides)
     full = load_demonstrations(args.env)
     expert, random = float(full.expert_return), float(full.random_return)  # type: ignore[arg-type]
     rewards, runs = {}, []
@@ -83,7 +88,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         for s in args.agent_seeds:
             began = time.perf_counter()
             policy, norm = train_agent(agent_config(args.agent, target), target, s, rewards[m])
-            mean, _ = score(policy, args.env, FULL["episodes"], EVAL_SEED_OFFSET + s, norm)
+            mean, _ = score(policy, task, FULL["episodes"], EVAL_SEED_OFFSET + s, norm)
             episode = replay(policy, target, EVAL_SEED_OFFSET + s)
             sums = {str(k): float(np.sum(r(*episode))) for k, r in rewards.items()}
             runs.append(
@@ -99,6 +104,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             print(f"model {m} agent {s}: score {runs[-1]['score']:.3f}, reward sums {sums}", flush=True)
     result = {
         "env": args.env,
+        "task": task,
         "target": target,
         "agent": args.agent,
         "n_demos": args.n_demos,
@@ -106,7 +112,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "reward_tail": irl["reward_tail"],
         "runs": runs,
     }
-    out = Path(args.out) if args.out else OUT / f"{args.env}_{args.agent}.json"
+    out = Path(args.out) if args.out else OUT / f"{task.removeprefix('sb3_batchirl/')}_{args.agent}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1) + "\n")
     return result

@@ -261,10 +261,44 @@ def sepsis_reward(g: ModuleType) -> Blocks:
     return {
         "settings": settings,
         "facts": facts,
+        "cues": _data_cues(g),
         "table": g._md_table("sepsis_reward/table.md"),
-        "files": g._files("sepsis_reward/sepsis_reward.json"),
+        "files": g._files("sepsis_reward/sepsis_reward.json", "data_cues.json"),
         "versions": g._versions(d.get("versions")),
     }
+
+
+def _data_cues(g: ModuleType) -> str:
+    """The two cues "auto" reads, per task: their ranges over the datasets and the choices they make."""
+    d = g._load("data_cues.json")
+    tasks: dict[str, list[dict[str, Any]]] = {}
+    for r in d["rows"]:
+        tasks.setdefault(r["task"], []).append(r)
+
+    def span(values: list[float], digits: int) -> str:
+        return f"{min(values):.{digits}f}-{max(values):.{digits}f}" if values else "- (nothing ends)"
+
+    def chosen(rows: list[dict[str, Any]], key: str) -> str:
+        now, before = sorted({r[key] for r in rows}), sorted({r[f"{key}_before"] for r in rows})
+        return ", ".join(now) + ("" if now == before else f" (the first rules: {', '.join(before)})")
+
+    rows = [
+        [
+            task,
+            f"{len(rs)} ({', '.join(str(n) for n in sorted({r['demos'] for r in rs}))} demos)",
+            span([r["ending_auc"] for r in rs if r["ending_auc"] is not None], 3),
+            chosen(rs, "sign"),
+            span([r["action_effect_ratio"] for r in rs], 2),
+            chosen(rs, "basis"),
+        ]
+        for task, rs in tasks.items()
+    ]
+    t = d["thresholds"]
+    return (
+        f"Thresholds: an ending is a goal at a held-out AUC of at least {t['goal_auc']}, actions steer at an "
+        f"effect ratio of at least {t['steer_ratio']}.\n\n"
+        + g._table(["data", "datasets", "ending AUC", "sign", "action effect ratio", "discriminator basis"], rows)
+    )
 
 
 _BASELINES = ("paper_loop", "lstd_mu", "scirl", "red", "bc")

@@ -12,9 +12,10 @@
   ``contrast_kwargs["discriminator_features"]="auto"`` takes ``phi(s, a)``. Read as the dynamics ensemble's
   action effect over its error on held-out demonstrations (:func:`action_effect_ratio`).
 
-Measured (``benchmarks/data_cues.py``): the ending accuracy is 0.985-0.997 on MountainCar and Acrobot (10 and 100
-demonstrations, seeds 0-4) and 0.69 on ICU-Sepsis (10,000 clinician patients, 5 and 25 actions); the action
-effect ratio is 7.6-141 on the three classic tasks and 0.17-0.19 on ICU-Sepsis. The thresholds lie between.
+Measured (``benchmarks/data_cues.py``, every dataset split as a default run splits it): the ending AUC is
+0.919-1.000 on MountainCar and Acrobot (10 and 100 demonstrations, seeds 0-4) and 0.67-0.69 on ICU-Sepsis (10,000
+clinician patients, 5 and 25 actions, seeds 0-2); the action effect ratio is 8.1-176 on the three classic tasks and
+0.16-0.19 on ICU-Sepsis. The thresholds lie between, and on the classic tasks every choice is what it was before.
 """
 
 from __future__ import annotations
