@@ -39,6 +39,16 @@ def test_reward_tables_follow_the_joint_action_index() -> None:
         sepsis_reward.reward_table(FluidAware(), "shaped", demos, model, "vaso", True)
 
 
+def test_a_rows_sign_and_basis_are_what_its_run_chose() -> None:
+    recorded = {"overrides": {}, "reward_sign": "centred", "reward_basis": "tril_encoder"}
+    assert sepsis_reward.choices(recorded) == "centred / phi"  # phi is whatever feature map the IRL ran on
+    assert sepsis_reward.choices({**recorded, "reward_basis": "quadratic"}) == "centred / quadratic"
+    assert sepsis_reward.choices({"overrides": {}}) == "cost / quadratic"  # made before the cues: what auto chose
+    older = {"overrides": {"reward_sign": "centred", "contrast_kwargs": {"discriminator_features": "phi"}}}
+    assert sepsis_reward.choices(older) == "centred / phi"
+    assert sepsis_reward.choices({"source": "red"}) == "-"  # not a BatchIRL row
+
+
 @pytest.mark.slow
 def test_quick_run_end_to_end(tmp_path) -> None:
     out = tmp_path / "sepsis"
@@ -51,7 +61,8 @@ def test_quick_run_end_to_end(tmp_path) -> None:
     sign = [r for r in record["runs"] if r["source"] == "sign"]
     assert all(r["mode"] == "-" and r["R_per_step_clinicians"] == pytest.approx(-1.0) for r in sign)
     table = (out / "table.md").read_text()
-    assert "| vaso (5) | sign | - | - | 1 |" in table and "0/1 |" in table  # a constant ranks nothing (no tail)
+    # a constant ranks nothing (no sign or basis, no tail)
+    assert "| vaso (5) | sign | - | - | - | 1 |" in table and "0/1 |" in table
     (out / "table.md").unlink()
     sepsis_reward.main(["--quick", "--report-only", "--out", str(out)])  # runs nothing, tabulates every run
     assert (out / "table.md").read_text() == table

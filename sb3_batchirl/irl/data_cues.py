@@ -78,7 +78,7 @@ def ending_auc(demos: DemonstrationBuffer, max_rows: int = CUE_ROWS, folds: int 
     all) of an L2-penalised logistic regression on :func:`_state_basis` of the next states, scored on trajectories
     it was not fitted on (``folds``-fold cross-validation over whole trajectories, drawn with seed 0, the held-out
     scores pooled). Held out, because in-sample a wide basis fits even a coin toss on small data (ICU-Sepsis,
-    1224 features: a balanced accuracy of 0.93 in-sample on 70 patients, 0.70 on 7,000), and a ranking, because a
+    1127 features: a balanced accuracy of 0.93 in-sample on 70 patients, 0.70 on 7,000), and a ranking, because a
     boundary fitted to a few endings can miss them all by a shift while still ranking them first.
 
     :param demos: the demonstrations (at most ``max_rows`` transitions are read)
