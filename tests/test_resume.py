@@ -213,18 +213,26 @@ def test_kill_minus_nine_mid_iteration_then_resume(
     assert_same_run(make(demos).learn(resume_from=path), reference)
 
 
-def test_a_checkpoint_from_before_reward_tail_resumes_at_the_clip(
-    demos: DemonstrationBuffer, reference: BatchIRL, tmp_path: Path
-) -> None:
+def older_checkpoint(demos: DemonstrationBuffer, tmp_path: Path, setting: str, **kwargs: Any) -> tuple[Path, Any]:
+    """A checkpoint of a run killed in iteration 1, rewritten as an earlier version wrote it: its configuration
+    without ``setting``; returns its path and the value the run had."""
     path = tmp_path / "run.zip"
     with pytest.MonkeyPatch.context() as patch:
         crash_on_call(patch, DSFN, "evaluate", 1)
         with pytest.raises(SimulatedKillError):
-            make(demos, checkpoint_path=path, reward_tail="clip").learn()  # the only tail there was
+            make(demos, checkpoint_path=path, **kwargs).learn()
     header = model_header(path)
-    assert header["config"].pop("reward_tail") == "clip"  # as an earlier version wrote it: no reward_tail
+    value = header["config"].pop(setting)
     older = tmp_path / "older.zip"
     rewrite_zip(path, older, {"header.json": json.dumps(header).encode()})
+    return older, value
+
+
+def test_a_checkpoint_from_before_reward_tail_resumes_at_the_clip(
+    demos: DemonstrationBuffer, reference: BatchIRL, tmp_path: Path
+) -> None:
+    older, tail = older_checkpoint(demos, tmp_path, "reward_tail", reward_tail="clip")  # the only tail there was
+    assert tail == "clip"
     with pytest.raises(CheckpointMismatchError, match="reward_tail"):
         make(demos).learn(resume_from=older)  # today's default is the soft tail: not the run that wrote it
     resumed = make(demos, reward_tail="clip").learn(resume_from=older)
@@ -235,15 +243,8 @@ def test_a_checkpoint_from_before_reward_tail_resumes_at_the_clip(
 def test_a_checkpoint_from_before_the_data_cues_resumes_under_the_first_rules(
     demos: DemonstrationBuffer, reference: BatchIRL, tmp_path: Path
 ) -> None:
-    path = tmp_path / "run.zip"
-    with pytest.MonkeyPatch.context() as patch:
-        crash_on_call(patch, DSFN, "evaluate", 1)
-        with pytest.raises(SimulatedKillError):
-            make(demos, checkpoint_path=path).learn()
-    header = model_header(path)
-    assert header["config"].pop("auto_rules") == AUTO_RULES  # as an earlier version wrote it: no entry
-    older = tmp_path / "older.zip"
-    rewrite_zip(path, older, {"header.json": json.dumps(header).encode()})
+    older, rules = older_checkpoint(demos, tmp_path, "auto_rules")
+    assert rules == AUTO_RULES
     resumed = make(demos, checkpoint_path=tmp_path / "again.zip").learn(resume_from=older)
     assert not resumed.run_state.reads_cues and resumed.run_state.config["auto_rules"] == 1
     assert model_header(tmp_path / "again.zip")["config"]["auto_rules"] == 1  # and its checkpoints keep them
