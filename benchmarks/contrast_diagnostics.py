@@ -46,7 +46,7 @@ import numpy as np
 import torch as th
 
 from benchmarks.methods import versions
-from benchmarks.reward_ranking import POLICIES, simulator_steps
+from benchmarks.reward_ranking import EPISODES, POLICIES, simulator_steps
 from benchmarks.transfer_rewards import default_reward_tail
 from sb3_batchirl import BatchIRL, LearnedReward
 from sb3_batchirl.cli.zoo import parse_overrides
@@ -152,6 +152,7 @@ def run_one(env_id: str, n_demos: int, seed: int, overrides: dict[str, Any], epi
         "seed": seed,
         "overrides": overrides,
         "reward_tail": model.reward_tail,
+        "episodes": None if env_id in SEPSIS else episodes,
         "basis": "phi" if basis is model.feature_map else "quadratic",
         "sign": transform["sign"],
         "model_expert": float(np.mean(expert)),
@@ -183,14 +184,24 @@ def without_tail(overrides: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in overrides.items() if k != "reward_tail"}
 
 
-def _key(row: dict[str, Any]) -> tuple[str, int, int, str, str]:
-    """A run's identity: the tail is part of it whether an override or the default chose it."""
+def row_episodes(row: dict[str, Any]) -> int | None:
+    """Simulator episodes per policy: recorded, or for an older row the 10 it was made with (None without a
+    simulator side)."""
+    if row["env"] in SEPSIS:
+        return None
+    return int(row.get("episodes") or 10)
+
+
+def _key(row: dict[str, Any]) -> tuple[str, int, int, str, str, int | None]:
+    """A run's identity: the tail is part of it whether an override or the default chose it, and so are the
+    simulator episodes."""
     return (
         row["env"],
         row["n_demos"],
         row["seed"],
         json.dumps(without_tail(row["overrides"]), sort_keys=True),
         row_tail(row),
+        row_episodes(row),
     )
 
 
@@ -199,7 +210,7 @@ def read_rows(path: Path) -> list[dict[str, Any]]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
 
 
-def _done(path: Path) -> set[tuple[str, int, int, str, str]]:
+def _done(path: Path) -> set[tuple[str, int, int, str, str, int | None]]:
     return {_key(r) for r in read_rows(path)}
 
 
@@ -210,13 +221,13 @@ def _fmt(value: Any) -> str:
 def markdown_table(rows: list[dict[str, Any]]) -> str:
     """One line per run: the reward per step on the model side and the simulator side, and the terminations."""
     head = (
-        "| env | demos | seed | basis / sign / tail "
+        "| env | demos | seed | basis / sign / tail | episodes "
         "| model: expert / pi0:0.25 / pi0:0.5 / random (AUC vs random) | ordered "
         "| simulator: expert / 30% random / random | ordered "
         "| fixed horizon: expert / 30% random / random | ordered "
         "| ends early, model: expert / random | held-out terminal: model / true |"
     )
-    lines = [head, "|---|---:|---:|---|---|---|---|---|---|---|---|---|"]
+    lines = [head, "|---|---:|---:|---|---:|---|---|---|---|---|---|---|---|"]
     order = sorted(rows, key=lambda r: (r["env"], r["n_demos"], r["seed"], json.dumps(without_tail(r["overrides"]))))
     default = default_reward_tail()
     for r in sorted(order, key=lambda r: row_tail(r) != default):  # stable: the default tail's rows first
@@ -227,6 +238,7 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
         over = f" {json.dumps(without_tail(r['overrides']))}" if without_tail(r["overrides"]) else ""
         lines.append(
             f"| {r['env']}{over} | {r['n_demos']} | {r['seed']} | {r['basis']} / {r['sign']} / {row_tail(r)} "
+            f"| {row_episodes(r) or '-'} "
             f"| {model} ({_fmt(r.get('auc_random'))}) | {'yes' if r['model_ordered'] else 'no'} "
             f"| {sides[0]} | {ordered[0]} | {sides[1]} | {ordered[1]} | {_fmt(t['expert'])} / {_fmt(t.get('random'))} "
             f"| {_fmt(t['held_out_predicted'])} / {_fmt(t['held_out_true'])} |"
@@ -234,12 +246,12 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def report(out: Path, settings: dict[str, Any]) -> None:
-    """``summary.json`` (every row with its reward tail, the settings, the versions) and ``table.md`` from
-    ``runs.jsonl``."""
-    rows = [{**r, "reward_tail": row_tail(r)} for r in read_rows(out / "runs.jsonl")]
+def report(out: Path) -> None:
+    """``summary.json`` (every row with its reward tail and simulator episodes, the default tail, the versions) and
+    ``table.md`` from ``runs.jsonl``."""
+    rows = [{**r, "reward_tail": row_tail(r), "episodes": row_episodes(r)} for r in read_rows(out / "runs.jsonl")]
     summary = {
-        "settings": {**settings, "default_reward_tail": default_reward_tail()},
+        "settings": {"default_reward_tail": default_reward_tail()},
         "versions": versions(),
         "rows": rows,
     }
@@ -252,7 +264,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--envs", nargs="+", default=["CartPole-v1", "MountainCar-v0", "Acrobot-v1"])
     parser.add_argument("--n-demos", nargs="+", type=int, default=[10, 100], help="ICU-Sepsis: patients")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
-    parser.add_argument("--episodes", type=int, default=10, help="simulator episodes per policy")
+    parser.add_argument("--episodes", type=int, default=EPISODES, help="simulator episodes per policy")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY:VALUE", help="BatchIRL overrides")
     parser.add_argument("--out", type=Path, default=RESULTS)
     parser.add_argument("--report-only", action="store_true")
@@ -266,13 +278,14 @@ def main(argv: list[str] | None = None) -> None:
             for env_id in args.envs:
                 for n in args.n_demos:
                     run = {"env": env_id, "n_demos": n, "seed": seed, "overrides": overrides, "reward_tail": tail}
+                    run["episodes"] = args.episodes
                     if _key(run) in done:
                         continue
                     row = run_one(env_id, n, seed, overrides, args.episodes)
                     with (args.out / "runs.jsonl").open("a") as log:
                         log.write(json.dumps(row) + "\n")
                     print(json.dumps(row), flush=True)
-    report(args.out, {"episodes": args.episodes})
+    report(args.out)
     print((args.out / "table.md").read_text())
 
 

@@ -46,6 +46,10 @@ CONFIGS: dict[str, dict[str, Any]] = {
     "max_margin_contrast": {"weight_method": "max_margin"},
 }
 POLICIES = ("expert", "expert_eps0.3", "random")
+#: Simulator episodes per policy. On Acrobot the per-step gap between the expert and the expert with 30% random
+#: actions is a few thousandths, and a rare episode that runs to the time limit (1 in 200 of the expert's, seed 1)
+#: moves a policy's pooled mean by as much: with 10 episodes the gap's sign changed with the draw.
+EPISODES = 1000
 FIELDS = [
     "env",
     "n_trajectories",
@@ -55,6 +59,11 @@ FIELDS = [
     "reward_expert",
     "reward_expert_eps0.3",
     "reward_random",
+    "gap_expert_eps",
+    "gap_expert_eps_se",
+    "gap_eps_random",
+    "gap_eps_random_se",
+    "episodes",
     "ranked",
     "expert_gt_random",
     "best_iteration",
@@ -65,31 +74,71 @@ FIELDS = [
 ]
 
 
+def simulator_episodes(
+    env_id: str, policy: str, episodes: int, seed: int, play_in: str | None = None
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Observations, actions and next observations of each of ``episodes`` simulator episodes of ``policy``
+    (``env_id``'s bundled expert with a share of uniform random actions: 0, 0.3 or 1), played in ``play_in``
+    (default ``env_id``; e.g. its fixed-horizon version, whose episodes match ``env_id``'s until those would end).
+
+    Episode ``i`` starts from reset seed ``1000 seed + i`` and draws its random actions from its own generator
+    (``[seed, i]``), whatever the policy: the policies' episodes pair up by their first state, and an episode does
+    not depend on how many are played. The episodes step in lockstep, so the expert acts on a batch.
+    """
+    eps = {"expert": 0.0, "expert_eps0.3": 0.3, "random": 1.0}[policy]
+    expert = load_expert(env_id)
+    envs = [gym.make(play_in or env_id) for _ in range(episodes)]
+    rngs = [np.random.default_rng([seed, i]) for i in range(episodes)]
+    obs = [env.reset(seed=seed * 1000 + i)[0] for i, env in enumerate(envs)]
+    rows: list[tuple[list[Any], list[int], list[Any]]] = [([], [], []) for _ in range(episodes)]
+    active = list(range(episodes))
+    while active:
+        greedy = expert.predict(np.stack([obs[i] for i in active]), deterministic=True)[0]
+        playing = []
+        for i, best in zip(active, greedy, strict=True):
+            env, rng = envs[i], rngs[i]
+            random_action = rng.random() < eps
+            action = int(rng.integers(env.action_space.n)) if random_action else int(best)  # type: ignore[attr-defined]
+            landed, _, terminated, truncated, _ = env.step(action)
+            for column, value in zip(rows[i], (obs[i], action, landed), strict=True):
+                column.append(value)
+            obs[i] = landed
+            if not (terminated or truncated):
+                playing.append(i)
+        active = playing
+    for env in envs:
+        env.close()
+    return [(np.array(o), np.array(a), np.array(n)) for o, a, n in rows]
+
+
 def simulator_steps(
     env_id: str, policy: str, episodes: int, seed: int, play_in: str | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Observations, actions and next observations of ``episodes`` simulator episodes of ``policy`` (``env_id``'s
-    bundled expert with a share of uniform random actions: 0, 0.3 or 1), played in ``play_in`` (default
-    ``env_id``; e.g. its fixed-horizon version, whose episodes match ``env_id``'s until those would end)."""
-    env = gym.make(play_in or env_id)
-    expert = load_expert(env_id)
-    rng = np.random.default_rng(seed)
-    obs_rows, act_rows, next_rows = [], [], []
-    for episode in range(episodes):
-        obs, _ = env.reset(seed=seed * 1000 + episode)
-        done = False
-        while not done:
-            eps = {"expert": 0.0, "expert_eps0.3": 0.3, "random": 1.0}[policy]
-            if rng.random() < eps:
-                action = int(rng.integers(env.action_space.n))  # type: ignore[attr-defined]
-            else:
-                action = int(expert.predict(obs, deterministic=True)[0])
-            obs_rows.append(obs)
-            act_rows.append(action)
-            obs, _, terminated, truncated, _ = env.step(action)
-            next_rows.append(obs)
-            done = terminated or truncated
-    return np.array(obs_rows), np.array(act_rows), np.array(next_rows)
+    """:func:`simulator_episodes` with every episode's steps concatenated, in order."""
+    parts = simulator_episodes(env_id, policy, episodes, seed, play_in)
+    return tuple(np.concatenate([part[i] for part in parts]) for i in range(3))  # type: ignore[return-value]
+
+
+def per_step_gaps(
+    reward: Any, episodes: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]], n_boot: int = 1000
+) -> dict[str, float]:
+    """Each policy's mean reward per step (all steps of all its episodes pooled), the two gaps of the ranking
+    (expert - 30%-random, 30%-random - random) and their standard errors over a paired bootstrap of the episodes
+    (episode ``i`` of every policy drawn together: they share their first state), seeded, so exact."""
+    sums = {p: np.array([transition_rewards(reward, *e).sum() for e in eps]) for p, eps in episodes.items()}
+    lengths = {p: np.array([len(e[1]) for e in eps], dtype=np.float64) for p, eps in episodes.items()}
+    n = len(next(iter(sums.values())))
+    draws = np.random.default_rng(0).integers(n, size=(n_boot, n))
+
+    def means(idx: np.ndarray | slice) -> dict[str, np.ndarray]:
+        return {p: sums[p][idx].sum(axis=-1) / lengths[p][idx].sum(axis=-1) for p in POLICIES}
+
+    point, boot = means(slice(None)), means(draws)
+    out = {f"reward_{p}": float(point[p]) for p in POLICIES}
+    for name, hi, lo in (("expert_eps", "expert", "expert_eps0.3"), ("eps_random", "expert_eps0.3", "random")):
+        out[f"gap_{name}"] = float(point[hi] - point[lo])
+        out[f"gap_{name}_se"] = float(np.std(boot[hi] - boot[lo]))
+    return out
 
 
 def default_reward_of(model: BatchIRL) -> LearnedReward:
@@ -115,9 +164,10 @@ def default_reward_of(model: BatchIRL) -> LearnedReward:
 
 
 def _row(
-    env_id: str, n: int, seed: int, config: str, model: BatchIRL, reward: Any, steps: dict[str, Any], seconds: float
+    env_id: str, n: int, seed: int, config: str, model: BatchIRL, reward: Any, episodes: dict[str, Any], seconds: float
 ) -> dict[str, Any]:
-    rewards = {p: float(np.mean(transition_rewards(reward, *steps[p]))) for p in POLICIES}
+    stats = per_step_gaps(reward, episodes)
+    rewards = {p: stats[f"reward_{p}"] for p in POLICIES}
     derived = config == "default" and model.contrast is None  # a paper run's model: the default reward derived
     return {
         "env": env_id,
@@ -125,7 +175,8 @@ def _row(
         "seed": seed,
         "config": config,
         "weight_method": "discriminator" if derived else model.weight_method,
-        **{f"reward_{p}": rewards[p] for p in POLICIES},
+        **stats,
+        "episodes": len(episodes["expert"]),
         "ranked": rewards["expert"] > rewards["expert_eps0.3"] > rewards["random"],
         "expert_gt_random": rewards["expert"] > rewards["random"],
         "best_iteration": "" if derived else model.best_iteration,
@@ -143,10 +194,10 @@ def run_one(env_id: str, n_trajectories: int, seed: int, config: str, episodes: 
     began = time.perf_counter()
     model = BatchIRL("MlpPolicy", demos, seed=seed, device="cpu", **CONFIGS[config]).learn()
     seconds = time.perf_counter() - began
-    steps = {p: simulator_steps(env_id, p, episodes, seed) for p in POLICIES}
-    rows = [_row(env_id, n_trajectories, seed, config, model, model.learned_reward, steps, seconds)]
+    played = {p: simulator_episodes(env_id, p, episodes, seed) for p in POLICIES}
+    rows = [_row(env_id, n_trajectories, seed, config, model, model.learned_reward, played, seconds)]
     if config == "paper":
-        rows.append(_row(env_id, n_trajectories, seed, "default", model, default_reward_of(model), steps, seconds))
+        rows.append(_row(env_id, n_trajectories, seed, "default", model, default_reward_of(model), played, seconds))
     return rows
 
 
@@ -185,7 +236,7 @@ def summarise(path: Path) -> dict[str, Any]:
     return summary
 
 
-def cost(seed: int = 0, episodes: int = 10) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+def cost(seed: int = 0, episodes: int = EPISODES) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Wall time of a default CartPole 10-demonstration run against ``contrast=None``, in one process, and the
     ranking rows of both models (the default one a real run)."""
     th.set_num_threads(1)
@@ -202,8 +253,8 @@ def cost(seed: int = 0, episodes: int = 10) -> tuple[dict[str, Any], list[dict[s
     actions = np.random.default_rng(0).integers(demos.n_actions, size=len(obs))
     derived = transition_rewards(default_reward_of(models["paper"]), obs, actions, landed)
     diff = np.abs(derived - transition_rewards(models["default"].learned_reward, obs, actions, landed))
-    steps = {p: simulator_steps("CartPole-v1", p, episodes, seed) for p in POLICIES}
-    rows = [_row("CartPole-v1", 10, seed, c, m, m.learned_reward, steps, times[c][0]) for c, m in models.items()]
+    played = {p: simulator_episodes("CartPole-v1", p, episodes, seed) for p in POLICIES}
+    rows = [_row("CartPole-v1", 10, seed, c, m, m.learned_reward, played, times[c][0]) for c, m in models.items()]
     return {
         "seconds": times,
         "ratio_default_over_paper": ratio,
@@ -219,7 +270,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--n-trajectories", nargs="+", type=int, default=[10, 100])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     parser.add_argument("--configs", nargs="+", default=["paper"], choices=list(CONFIGS))
-    parser.add_argument("--episodes", type=int, default=10, help="simulator episodes per policy")
+    parser.add_argument("--episodes", type=int, default=EPISODES, help="simulator episodes per policy")
     parser.add_argument("--out", type=Path, default=RESULTS)
     parser.add_argument("--cost", action="store_true", help="measure the wall-time ratio only")
     args = parser.parse_args(argv)

@@ -18,7 +18,7 @@ policies are always learned on the original task.
 Reward modes (:func:`~benchmarks.transfer_rewards.make_reward`): a base, ``state_action`` (``r(s, a)``),
 ``state_only`` or ``state_max`` (mean or max over actions), and ``+``-joined transforms ``normalised``, ``signed``
 and ``shaped``. ``--reward-modes`` applies to ``learned``, ``--baseline-modes`` to the other learned rewards; the
-``sign`` constant is used as is.
+``sign`` and ``antisign`` constants are used as they are.
 
 One CSV row per run is appended to ``OUT/runs.csv`` as it finishes; rows already there are skipped, so a killed
 benchmark resumes. A run's identity holds its source's settings, the learned reward's tail always among them
@@ -55,6 +55,7 @@ from benchmarks.quality import normalised
 from benchmarks.transfer_agents import ALGOS, agent_config, score, scoring_env, train_agent
 from benchmarks.transfer_rewards import (
     BATCHIRL_SOURCES,
+    CONSTANT_SOURCES,
     SOURCES,
     ModeReward,
     baseline_reward,
@@ -152,7 +153,7 @@ def _agent_jobs(env_id: str, target: str, agent: str, st: dict[str, Any]) -> lis
             continue
         key = "irl" if source in BATCHIRL_SOURCES else "reward"
         config = {**base, key: source_config(source, st["overrides"]), **_model_version(source)}
-        modes = ["-"] if source == "sign" else st["reward_modes" if source == "learned" else "baseline_modes"]
+        modes = ["-"] if source in CONSTANT_SOURCES else st["reward_modes" if source == "learned" else "baseline_modes"]
         jobs += [
             Job(env_id, target, n, s, agent, source, m, config)
             for n in st["n_demos"]
@@ -240,8 +241,8 @@ def _reward(job: Job, out: str, demos: DemonstrationBuffer, row: dict[str, Any])
     """The reward ``job``'s agent trains on, learned from ``demos`` (BatchIRL-type: the cached model)."""
     from sb3_batchirl.irl.batch_irl import BatchIRL
 
-    if job.condition == "sign":
-        return ModeReward(baseline_reward("sign", job.env_id, demos, job.seed, {})), False
+    if job.condition in CONSTANT_SOURCES:
+        return ModeReward(baseline_reward(job.condition, job.env_id, demos, job.seed, {})), False
     if job.condition not in BATCHIRL_SOURCES:
         began = time.perf_counter()
         with _single_thread():

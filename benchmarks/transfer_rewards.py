@@ -7,7 +7,9 @@ its default, which is that loop); ``lstd_mu`` is the same loop with LSTD-mu and 
 baseline); ``scirl`` is SCIRL's ``theta . phi(s)`` on the hand-made features; ``red`` is random expert distillation
 (:class:`~sb3_batchirl.baselines.red.RED`); ``bc`` is ``log pi_BC(a | s)`` with TRIL's network and
 ``transition_weight=0``; ``sign`` is the constant of the data's sign (+1 when the demonstrations are cut by the
-time limit, -1 when they end by termination). Every method sees the same demonstrations, and those that
+time limit, -1 when they end by termination), and ``antisign`` the opposite constant, a diagnostic of that
+control: at a fixed horizon neither teaches anything, so what an agent gets from either comes from how the agent
+meets a constant of that sign. Every method sees the same demonstrations, and those that
 validate (BatchIRL, SCIRL, BC) the same 70/30 split by trajectory.
 
 Overrides (``--set``) are BatchIRL's; a key prefixed by a source's name (``scirl.n_iterations:200``,
@@ -40,7 +42,10 @@ SOURCES: dict[str, str] = {
     "red": "random expert distillation (Wang et al. 2019)",
     "bc": "log pi_BC(a | s) (TRIL, transition_weight=0)",
     "sign": "a constant of the data's sign",
+    "antisign": "a constant of the opposite sign (a diagnostic of the sign-only control)",
 }
+#: The constant sources: the factor on the data's sign.
+CONSTANT_SOURCES = {"sign": 1.0, "antisign": -1.0}
 BATCHIRL_SOURCES = ("learned", "paper_loop", "lstd_mu")  # trained once per (task, |D_e|, seed) and cached
 _OWN_KEYS = (*METHOD_NAMES, *SOURCES)  # override prefixes that reach one source only
 _NEW_REWARD_KEYS = ("weight_method", "contrast", "contrast_kwargs", "reward_tail")
@@ -276,8 +281,8 @@ def baseline_reward(
 ) -> TableReward:
     """Train the reward of a source outside :data:`BATCHIRL_SOURCES` on ``demos`` (``config`` from
     :func:`source_config`)."""
-    if source == "sign":
-        return ConstantReward(data_sign(demos), demos.n_actions)
+    if source in CONSTANT_SOURCES:
+        return ConstantReward(CONSTANT_SOURCES[source] * data_sign(demos), demos.n_actions)
     if source == "red":
         from sb3_batchirl.baselines.red import RED
 

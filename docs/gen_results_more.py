@@ -71,6 +71,13 @@ def dsfn_iterates(g: ModuleType) -> Blocks:
     return blocks
 
 
+def _gap(row: dict[str, str], name: str) -> str:
+    """A ranking gap with its bootstrap standard error, or a dash for rows that record none."""
+    if not row.get(f"gap_{name}"):
+        return "-"
+    return f"{float(row[f'gap_{name}']):+.4f} ({float(row[f'gap_{name}_se']):.4f})"
+
+
 def reward_ranking(g: ModuleType) -> Blocks:
     """Mean learned reward per step of the expert, the expert with 30% random actions and a uniform random policy."""
     runs = g._rows("reward_ranking/runs.csv")
@@ -83,12 +90,28 @@ def reward_ranking(g: ModuleType) -> Blocks:
             f"{float(r['reward_expert']):.3f}",
             f"{float(r['reward_expert_eps0.3']):.3f}",
             f"{float(r['reward_random']):.3f}",
+            _gap(r, "expert_eps"),
+            _gap(r, "eps_random"),
+            r.get("episodes") or "10",
             "yes" if r["ranked"] == "True" else "no",
             "run" if r["source"] == "run" else "derived from the `paper` run",
         ]
-        for r in sorted(runs, key=lambda r: (r["config"], r["env"], int(r["seed"])))
+        for r in sorted(runs, key=lambda r: (r["config"], r["env"], int(r["n_trajectories"]), int(r["seed"])))
     ]
-    header = ["env", "demos", "seed", "config", "expert", "expert, 30% random", "uniform random", "ranked", "source"]
+    header = [
+        "env",
+        "demos",
+        "seed",
+        "config",
+        "expert",
+        "expert, 30% random",
+        "uniform random",
+        "expert - 30% (s.e.)",
+        "30% - random (s.e.)",
+        "episodes",
+        "ranked",
+        "source",
+    ]
     summary = g._load("reward_ranking/summary.json")
     bar = []
     for config, s in summary.items():
@@ -307,7 +330,8 @@ _BASELINES = ("paper_loop", "lstd_mu", "scirl", "red", "bc")
 def _fixed_horizon_line(target: str, agent: str, rows: dict[str, dict[str, Any]]) -> str:
     """One bar line for one target and agent at 100 demonstrations: the learned reward against the true reward
     (within 0.05, and >= 0.9 on CartPole and Acrobot; on a changed-dynamics variant within 0.1 and above the copied
-    TRIL policy), the sign-only control (<= 0.2) and every baseline reward that was run."""
+    TRIL policy), the sign-only control (<= 0.2), the opposite constant where it was run, and every baseline reward
+    that was run."""
     task = target.removeprefix("sb3_batchirl/FixedHorizon")
     variant = task not in ("CartPole-v1", "MountainCar-v0", "Acrobot-v1")
     true, sign, learned, copied = (rows.get(k) for k in ("true", "sign", "learned", "copied"))
@@ -331,6 +355,8 @@ def _fixed_horizon_line(target: str, agent: str, rows: dict[str, dict[str, Any]]
     if sign is not None:
         within = "<=" if sign["score"] <= 0.2 else ">"
         parts.append(f"sign-only control {sign['score']:.3f} over {sign['seeds']} ({within} 0.2)")
+    if "antisign" in rows:
+        parts.append(f"the opposite constant {rows['antisign']['score']:.3f} over {rows['antisign']['seeds']}")
     ran = [b for b in _BASELINES if b in rows]
     if ran and learned is not None:
         beaten = [b for b in ran if learned["score"] > rows[b]["score"]]
@@ -384,15 +410,15 @@ def contrast_diagnostics(g: ModuleType) -> Blocks:
     d = g._load("contrast_diagnostics/summary.json")
     facts = []
 
-    def group(r: dict[str, Any]) -> tuple[str, str, str]:
+    def group(r: dict[str, Any]) -> tuple[str, str, str, int]:
         others = {k: v for k, v in r["overrides"].items() if k != "reward_tail"}  # the tail is its own field
-        return r["env"], json.dumps(others, sort_keys=True), r["reward_tail"]
+        return r["env"], json.dumps(others, sort_keys=True), r["reward_tail"], r.get("episodes") or 0
 
     default_tail = d["settings"]["default_reward_tail"]
-    for env, over, tail in sorted(
+    for env, over, tail, episodes in sorted(
         {group(r) for r in d["rows"]}, key=lambda k: (k[0], k[1] != "{}", k[2] != default_tail, k)
     ):
-        rows = [r for r in d["rows"] if group(r) == (env, over, tail)]
+        rows = [r for r in d["rows"] if group(r) == (env, over, tail, episodes)]
         seeds = ", ".join(sorted({f"{r['n_demos']}/{r['seed']}" for r in rows}))
         what = (
             "the defaults"
@@ -404,7 +430,7 @@ def contrast_diagnostics(g: ModuleType) -> Blocks:
             f"{seeds}): ordered on the model's roll-outs in {sum(r['model_ordered'] for r in rows)}"
         )
         if "sim_expert" in rows[0]:
-            line += f", on the simulator in {sum(r['sim_ordered'] for r in rows)}"
+            line += f", on the simulator ({episodes} episodes per policy) in {sum(r['sim_ordered'] for r in rows)}"
         if "fh_expert" in rows[0]:
             line += f", at a fixed horizon in {sum(r['fh_ordered'] for r in rows)}"
         aucs = [r["auc_random"] for r in rows]

@@ -74,10 +74,18 @@ def test_a_runs_identity_holds_its_tail_however_it_was_chosen() -> None:
     chosen = {**base, "overrides": {"reward_tail": "soft"}}  # the soft tail by --set, before rows recorded it
     recorded = {**base, "overrides": {}, "reward_tail": "soft"}  # the soft tail as the default, recorded
     assert (row_tail(older_default), row_tail(chosen), row_tail(recorded)) == ("clip", "soft", "soft")
-    assert _key(chosen) == _key(recorded) == ("Acrobot-v1", 10, 0, "{}", "soft") != _key(older_default)
+    assert _key(chosen) == _key(recorded) == ("Acrobot-v1", 10, 0, "{}", "soft", 10) != _key(older_default)
     other = {**base, "overrides": {"contrast_kwargs": {"initial_share": 0.0}}}
-    assert _key(other)[3:] == ('{"contrast_kwargs": {"initial_share": 0.0}}', "clip")
-    assert "quadratic / cost / soft" in markdown_table([{**row_fields(), **recorded}]).splitlines()[2]
+    assert _key(other)[3:] == ('{"contrast_kwargs": {"initial_share": 0.0}}', "clip", 10)
+    assert "quadratic / cost / soft | 10 " in markdown_table([{**row_fields(), **recorded}]).splitlines()[2]
+
+
+def test_a_runs_identity_holds_its_simulator_episodes() -> None:
+    # A row without the field was made with 10 episodes per policy; more episodes are another run
+    older = {"env": "Acrobot-v1", "n_demos": 10, "seed": 0, "overrides": {}, "reward_tail": "soft"}
+    assert _key(older)[-1] == 10 and _key({**older, "episodes": 200})[-1] == 200
+    sepsis = {**older, "env": "ICU-Sepsis-vaso"}  # no simulator side, no episodes
+    assert _key(sepsis)[-1] is None and "| - |" in markdown_table([{**row_fields(), **sepsis}]).splitlines()[2]
 
 
 def row_fields() -> dict[str, object]:

@@ -274,7 +274,8 @@ def test_jobs_of_every_reward_source() -> None:
     assert {j.target for j in grid} == {"sb3_batchirl/FixedHorizonMountainCar-v0"}
     count = lambda c: sum(j.condition == c for j in grid)  # noqa: E731
     assert count("true") == 2 and count("copied") == 2 * 2 * 2 and count("learned") == 2 * 2
-    assert count("sign") == 2 * 2 and {j.reward_mode for j in grid if j.condition == "sign"} == {"-"}
+    for constant in ("sign", "antisign"):
+        assert count(constant) == 2 * 2 and {j.reward_mode for j in grid if j.condition == constant} == {"-"}
     for source in ("paper_loop", "lstd_mu", "scirl", "red", "bc"):
         assert count(source) == 2 * 2 * 2  # |D_e| x modes x seeds
     red = next(j for j in grid if j.condition == "red")
@@ -318,6 +319,8 @@ def test_baseline_rewards_closed_forms(cartpole_demos) -> None:
     obs = mountain.flat()["observations"][:4]
     np.testing.assert_array_equal(sign(obs, np.zeros(4)), -np.ones(4, dtype=np.float32))
     assert sign.all_actions(obs).shape == (4, 3)
+    antisign = transfer_rewards.baseline_reward("antisign", "MountainCar-v0", mountain, 0, {})
+    np.testing.assert_array_equal(antisign.all_actions(obs), np.ones((4, 3), dtype=np.float32))
 
     class Fixed:  # pi(a | s) known: [0.25, 0.75] everywhere
         def action_probabilities(self, observations: np.ndarray) -> np.ndarray:
