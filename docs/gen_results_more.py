@@ -78,6 +78,20 @@ def _gap(row: dict[str, str], name: str) -> str:
     return f"{float(row[f'gap_{name}']):+.4f} ({float(row[f'gap_{name}_se']):.4f})"
 
 
+def _gap_spread(rows: list[dict[str, str]]) -> str:
+    """How many standard errors the expert - 30%-random gap spans, least and most, over rows that record one."""
+    rows = [r for r in rows if r.get("gap_expert_eps_se")]
+    if not rows:
+        return ""
+    z = sorted((float(r["gap_expert_eps"]) / float(r["gap_expert_eps_se"]), r) for r in rows)
+    low, high = z[0], z[-1]
+    least = f"{low[1]['env']}, {low[1]['n_trajectories']} demonstrations, seed {low[1]['seed']}"
+    return (
+        f" The expert - 30%-random gap is {low[0]:.1f} ({least}) to {high[0]:.1f} standard errors, over "
+        f"{low[1]['episodes']} episodes per policy."
+    )
+
+
 def reward_ranking(g: ModuleType) -> Blocks:
     """Mean learned reward per step of the expert, the expert with 30% random actions and a uniform random policy."""
     runs = g._rows("reward_ranking/runs.csv")
@@ -119,6 +133,7 @@ def reward_ranking(g: ModuleType) -> Blocks:
         bar.append(
             f"- `{config}`, {RANKING_CONFIGS.get(config, config)}: expert > 30%-random > random in {s['ranked']} of "
             f"{s['models']} models ({', '.join(envs)}); expert > random in {s['expert_gt_random']} of {s['models']}."
+            + _gap_spread([r for r in runs if r["config"] == config])
         )
     cost = g._load("reward_ranking/cost.json")
     paper_s, default_s = statistics.mean(cost["seconds"]["paper"]), statistics.mean(cost["seconds"]["default"])

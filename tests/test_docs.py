@@ -81,10 +81,15 @@ def test_later_pages_hold_the_numbers_of_the_result_files() -> None:
 def test_the_contrast_page_counts_the_result_files_rows() -> None:
     """The contrast diagnostics page's per-task counts come from its summary file."""
     gen = _gen_results()
-    rows = [r for r in gen._load("contrast_diagnostics/summary.json")["rows"] if r["env"] == "Acrobot-v1"]
-    default = [r for r in rows if not r["overrides"]]
+    summary = gen._load("contrast_diagnostics/summary.json")
+    tail = summary["settings"]["default_reward_tail"]
+    rows = [r for r in summary["rows"] if r["env"] == "Acrobot-v1" and r["reward_tail"] == tail]
+    default = [r for r in rows if not {k for k in r["overrides"] if k != "reward_tail"}]
+    episodes = max(r["episodes"] for r in default)
+    default = [r for r in default if r["episodes"] == episodes]
     line = (
-        f"ordered on the model's roll-outs in {sum(r['model_ordered'] for r in default)}, on the simulator in "
-        f"{sum(r['sim_ordered'] for r in default)}, at a fixed horizon in {sum(r['fh_ordered'] for r in default)};"
+        f"ordered on the model's roll-outs in {sum(r['model_ordered'] for r in default)}, on the simulator "
+        f"({episodes} episodes per policy) in {sum(r['sim_ordered'] for r in default)}, at a fixed horizon in "
+        f"{sum(r['fh_ordered'] for r in default)};"
     )
     assert line in gen.render("contrast_diagnostics")
