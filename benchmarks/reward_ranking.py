@@ -47,8 +47,8 @@ CONFIGS: dict[str, dict[str, Any]] = {
 }
 POLICIES = ("expert", "expert_eps0.3", "random")
 #: Simulator episodes per policy. On Acrobot the per-step gap between the expert and the expert with 30% random
-#: actions is a few thousandths, and a rare episode that runs to the time limit (1 in 200 of the expert's, seed 1)
-#: moves a policy's pooled mean by as much: with 10 episodes the gap's sign changed with the draw.
+#: actions is a few thousandths, and a rare episode that runs to the time limit (one in 1000 of the expert's on
+#: seeds 1, 2 and 4) moves a policy's pooled mean by as much: with 10 episodes the gap's sign changed with the draw.
 EPISODES = 1000
 FIELDS = [
     "env",
