@@ -162,6 +162,8 @@ def plot_reward_curves(runs: Sequence[dict[str, dict[str, list[float]]]], path: 
     """
     from matplotlib.figure import Figure
 
+    from benchmarks.plots import provenance
+
     names = [n for n in REWARD_FEATURES if runs and all(n in run for run in runs)]
     fig = Figure(figsize=(3.6 * max(len(names), 1), 3.4), layout="constrained")
     axes = fig.subplots(1, max(len(names), 1), squeeze=False, sharey=True)[0]
@@ -188,6 +190,7 @@ def plot_reward_curves(runs: Sequence[dict[str, dict[str, list[float]]]], path: 
     axes[0].set_ylabel("learned reward $R_w(s, a)$")
     if names:
         axes[0].legend(fontsize="small")
+    fig.supxlabel(provenance(), fontsize=6, color="grey", x=0.005, ha="left")  # the hardware and versions
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
