@@ -82,10 +82,10 @@ class ContrastSettings:
     :param initial_share: this share of the ``n_starts`` roll-outs starts from the trajectories' first states (drawn
         uniformly among them), the rest from any data state drawn uniformly: the contrast then also holds where a
         policy goes from the start, not only where it strays from the expert's path. Measured
-        (``benchmarks/contrast_diagnostics.py``, 3 tasks x 10 and 100 demonstrations x seeds 0-4, 10 simulator
-        episodes per policy, the clip): the expert above random in all 30 models at 0.5 and in 28 at 0, where random
-        drew level with the expert on Acrobot. At 0.5 and the soft tail, with 1000 episodes, the reward ranks expert >
-        expert with 30% random actions > random in all 30 (``benchmarks/reward_ranking.py``). Fresh DQN on
+        (``benchmarks/contrast_diagnostics.py``, 3 tasks x 10 and 100 demonstrations x seeds 0-4, 1000 simulator
+        episodes per policy, the clip): expert > expert with 30% random actions > random in all 30 models at 0.5 and
+        in 28 at 0, where random's lead over the expert on Acrobot shrinks from 0.09-0.16 per step to 0.003-0.039. At
+        0.5 and the soft tail the reward ranks the three in all 30 (``benchmarks/reward_ranking.py``). Fresh DQN on
         fixed-horizon CartPole (100 demonstrations, 3 seeds) scored 1.00 on the reward at 0.5 and 0.66 at 0
     :param max_fit_transitions: the dynamics ensemble and the discriminator's expert side are fitted on at most
         this many training transitions, and the stopping threshold is calibrated on at most this many held-out
