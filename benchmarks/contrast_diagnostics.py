@@ -277,8 +277,14 @@ def main(argv: list[str] | None = None) -> None:
         for seed in args.seeds:
             for env_id in args.envs:
                 for n in args.n_demos:
-                    run = {"env": env_id, "n_demos": n, "seed": seed, "overrides": overrides, "reward_tail": tail}
-                    run["episodes"] = args.episodes
+                    run = {
+                        "env": env_id,
+                        "n_demos": n,
+                        "seed": seed,
+                        "overrides": overrides,
+                        "reward_tail": tail,
+                        "episodes": args.episodes,
+                    }
                     if _key(run) in done:
                         continue
                     row = run_one(env_id, n, seed, overrides, args.episodes)
